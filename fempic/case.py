@@ -167,7 +167,10 @@ MODEL_COEFFS: dict[str, dict[str, dict[str, CoeffSpec]]] = {
             "mu_w": CoeffSpec(default=0.0, lo=0.0, unit="-",
                               doc="Coulomb friction coefficient of the particles against the "
                                   "front/back walls of the quasi-2D channel "
-                                  "(side_wall_friction); 0 = off"),
+                                  "(side_wall_friction, fempic.friction); 0 = off"),
+            "janssen_k": CoeffSpec(default=1.0, lo=0.0, unit="-",
+                                   doc="ratio of the wall-normal stress on the front/back walls "
+                                       "to tau_p (1: eq 9's stress is isotropic)"),
         },
     },
     "projection": {"filtered": {}, "lumped": {}},
@@ -588,6 +591,11 @@ def _cross_checks(case: Case) -> None:
         raise CaseError(f"observe.lines_y = {_fmt(list(o.lines_y))}: every line must lie in the "
                         f"channel, 0 <= y <= geometry.height = {g.height:g} m "
                         f"(outside: {_fmt(bad)})")
+    mu_w = case.walls.coeffs.get("mu_w", 0.0)
+    if mu_w and g.dim != 2:
+        raise CaseError(f"walls.mu_w = {_fmt(mu_w)} with geometry.dim = {g.dim}: side-wall "
+                        "friction models the front/back walls of the quasi-2D gap; allowed: "
+                        "walls.mu_w = 0 in 3D (the walls are in the mesh)")
     if not o.bin_width <= g.width:
         raise CaseError(f"observe.bin_width = {_fmt(o.bin_width)}: must be <= geometry.width = "
                         f"{g.width:g} m")

@@ -21,9 +21,12 @@ One step, dt, in the order the data flows (paper eqs 1-9):
 6. **packing** (eq 9's gradient, implicit): the predicted, filtered eps* is projected, the
    implicit granular-pressure equation (fempic.stress, phi = 0 on the open orifice) gives
    phi = tau_p(eps^{n+1}); each parcel's velocity gets du = -dt grad(phi) / ((1 + D dt) rho_p
-   eps_p), and its position moves by dt du computed with grad(F^-1 phi) instead (F: the
-   projection's filter), so that the *filtered* eps_p the packing balanced is the one the
-   parcels realise (fempic.projection.Projector.unfilter);
+   eps_p) and its position moves by dt du, the same du: the velocity a parcel keeps is the
+   one it moved with.  (fempic moved the positions with grad(F^-1 phi) before, F the
+   projection's filter, so that the filtered eps_p realised the packing's target exactly; the
+   velocity and the displacement then differed: a still bed kept a stored v_y of -5.8 mm/s,
+   and in a draining bed that spurious particle flux eps_p v_p made the gas flow up through
+   the bed and aerate it, tripling the discharge.  docs/coupling.md has the numbers.)
 7. **parcels -> mesh**: eps_p, so eps_g = 1 - eps_p, and the particle volume flux eps_p v_p,
    whose divergence is d(eps_g)/dt in the gas continuity equation;
 8. **gas step** (fempic.gas), without convection: in the dense regime the gas inertia
@@ -44,6 +47,7 @@ from fempic.case import Case
 from fempic.damping import make_damping
 from fempic.drag import make_drag
 from fempic.feed import SiloFeed
+from fempic.friction import make_side_wall_friction
 from fempic.gas import GasSolver
 from fempic.geometry import TAGS, create_domain
 from fempic.interpolation import Interpolator
@@ -133,6 +137,7 @@ class Simulation:
         self.packing = make_packing(case.packing.model, self.stress, self.gas.Q,
                                     rho_p=par.density, **self._packing_options())
         self.damping = make_damping(case)
+        self.friction = make_side_wall_friction(case, self.gdim)
         # The silo above the inlet is full: parcels pushed up meet material, so for the parcels
         # the inlet is a wall (the gas sees ambient pressure there); they leave only below.
         self.walls = make_walls(case, wall_tags=bnd["particle_walls"],
@@ -277,6 +282,10 @@ class Simulation:
         if self.damping.active:
             v_star = self.damping.apply(v_star, self._mean_parcel_velocity(v_star, lam), dt,
                                         eps_p=eps_p)
+        if self.friction is not None:
+            tau_p = (self.stress.tau(eps_p) if self.phi is None
+                     else self.interp.value(self.phi, p.cell, lam))
+            v_star = self.friction.apply(v_star, tau_p, eps_p, p.rho, D, dt)
         # what the parcels received from the gas this step, deposited where they were
         m = p.mass()
         beta = self.proj.deposit(m * D, p, lam=lam, filtered=self.filtered)
@@ -300,12 +309,12 @@ class Simulation:
         eps_here = self.interp.value(eps_star, p.cell, lam)
         grad_phi = self.interp.grad(self.phi, p.cell, lam)
         du = self.packing.correction_velocity(grad_phi, eps_here, p.extra["D"], dt)
-        grad_phi_raw = self.interp.grad(self.proj.unfilter(self.phi), p.cell, lam)
-        du_raw = self.packing.correction_velocity(grad_phi_raw, eps_here, p.extra["D"], dt)
         self.timing["coupling"] += _time.perf_counter() - tic
         tic = _time.perf_counter()
+        # the same du for the velocity and the position: a parcel's velocity is the one it
+        # moved with (see the module docstring, step 6)
         p.v = p.v + du
-        self._move(dt * du_raw)
+        self._move(dt * du)
         self.timing["parcels"] += _time.perf_counter() - tic
         tic = _time.perf_counter()
         self.gas.eps_g_n.x.array[:] = self.gas.eps_g.x.array

@@ -73,7 +73,7 @@ def test_model_coefficients():
     c = load_case(SMALL, ["damping.model=relaxation", "damping.tau_D=2e-3", "walls.mu_w=0.3"])
     assert c.damping.coeffs == {"tau_D": 2e-3}
     assert c.walls.coeffs["mu_w"] == 0.3
-    assert load_case(None).walls.coeffs == {"mu_w": 0.0}   # side-wall friction off by default
+    assert load_case(None).walls.coeffs == {"mu_w": 0.0, "janssen_k": 1.0}   # friction off by default
     # without tau_D the relaxation model estimates it: nothing is filled in
     assert load_case(SMALL, ["damping.model=relaxation"]).damping.coeffs == {}
     with pytest.raises(CaseError, match=r"damping\.tau_D = 0\.0: must be > 0"):

@@ -145,7 +145,10 @@ def sweep():
 def test_bed_momentum_balance(sweep):
     W = sweep["weight"]
     for r in sweep["rows"]:
-        assert r["phi_b"] == pytest.approx(r["tau_b"], abs=1.0), r     # phi = tau_p(eps)
+        # phi = tau_p(eps^{n+1}), the packing's target; eps_b is the filtered eps_p the parcels
+        # realised after the (smooth) correction, which differs from the target by the filter's
+        # damping of the correction's short wavelengths (fempic.simulation step 6): 2 %
+        assert r["phi_b"] == pytest.approx(r["tau_b"], rel=0.02), r
         assert r["dp"] + r["phi_b"] == pytest.approx(W, rel=0.05), r
 
 

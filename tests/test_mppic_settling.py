@@ -44,16 +44,17 @@ def settled():
         sim.step()
     top0 = comm.allreduce(sim.parcels.x[:, 1].max(initial=-np.inf), op=MPI.MAX)
     ycm0 = comm.allreduce(sim.parcels.x[:, 1].sum()) / comm.allreduce(len(sim.parcels))
-    eps_max, speed = [], []
+    eps_max, speed, vys = [], [], []
     for _ in range(int(round(T_WINDOW / sim.dt))):
         sim.step()
         eps_max.append(comm.allreduce(sim.eps_p.x.array.max(initial=0.0), op=MPI.MAX))
         s = np.linalg.norm(sim.parcels.v, axis=1)
         speed.append(comm.allreduce(s.sum()) / comm.allreduce(s.size))
+        vys.append(comm.allreduce(sim.parcels.v[:, 1].sum()) / comm.allreduce(s.size))
     top1 = comm.allreduce(sim.parcels.x[:, 1].max(initial=-np.inf), op=MPI.MAX)
     ycm1 = comm.allreduce(sim.parcels.x[:, 1].sum()) / comm.allreduce(len(sim.parcels))
     out = dict(sim=sim, n0=n0, eps_max=np.array(eps_max), speed=np.array(speed),
-               top0=top0, top1=top1, ycm0=ycm0, ycm1=ycm1, eps_cp=case.particles.eps_cp)
+               vy=float(np.mean(vys)), top0=top0, top1=top1, ycm0=ycm0, ycm1=ycm1, eps_cp=case.particles.eps_cp)
     print(f"\nsettling: max eps_p {out['eps_max'].max():.4f} (eps_cp {out['eps_cp']}), "
           f"mean |v_p| over the window {out['speed'].mean() * 1e3:.2f} mm/s "
           f"(last step {out['speed'][-1] * 1e3:.2f}), free surface {top0 * 1e3:.3f} -> "
@@ -74,11 +75,11 @@ def test_settled_bed_respects_close_packing(settled):
     assert bal["parcels"]["inside"] == settled["n0"]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "open bug: a settled bed's stored parcel velocity is O(g dt), not ~0: mean |v_p| = 6.4 mm/s "
-    "at dt = 1e-3 s and 4.0 mm/s at dt = 5e-4 s (bottom layer -15 mm/s downward while it does "
-    "not move); the velocity gets du from the filtered phi, the position du_raw from the "
-    "deconvolved one"))
 def test_settled_bed_is_still(settled):
-    # 1 mm/s: the bound, 1 % of the ~0.1 m/s settling speed
+    # 1 mm/s: the bound, 1 % of the ~0.1 m/s settling speed (measured: 0.75 mm/s at
+    # dt = 1e-3 s; the velocity a parcel keeps is the one it moved with, fempic.simulation)
     assert settled["speed"].mean() < 1e-3
+    # no coherent sinking hidden in the speeds: the mean v_y of a still bed is ~0 (measured
+    # +0.01 mm/s; before the fix the stored v_y was -5.8 mm/s while the bed did not move)
+    vy = settled["vy"]
+    assert abs(vy) < 0.2e-3

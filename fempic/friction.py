@@ -1,0 +1,89 @@
+r"""Side-wall friction: Coulomb friction of the particles against the front and back walls of
+the quasi-2D channel (effect name ``side_wall_friction``, case key ``walls.mu_w``).
+
+The rig is a 160 mm x 15 mm channel between glass walls; fempic's 2D model averages over the
+gap D (``geometry.depth``), so the front and back walls are not in the mesh.  The particle
+normal stress presses the beads against them with sigma_zz = K tau_p (K = ``walls.janssen_k``,
+1 by default because the MP-PIC stress of eq. 9 is isotropic), and each wall resists sliding
+with the Coulomb shear stress mu_w sigma_zz.  Averaged over the gap, two walls give a force
+per unit mixture volume
+
+    f_w = -(2 mu_w K tau_p / D) v_p / |v_p|,
+
+i.e. per unit particle mass (divide by eps_p rho_p) a deceleration of magnitude
+
+    a_w = 2 mu_w K tau_p / (D eps_p rho_p)                                       (F1)
+
+against the parcel's in-plane velocity.  This is Janssen's wall friction, the reason a bed in a
+narrow silo does not press on the bottom with its whole weight: where it acts alone, tau_p
+saturates at rho_p eps_p g D / (2 mu_w K) at depth (``janssen_stress``).
+
+Coulomb friction is rate independent and can hold a parcel still.  It is integrated over the
+step exactly for a_w frozen (dv/dt = -a_w v / |v|), together with the implicit drag factor
+1 / (1 + D_p dt) that the packing correction also carries (fempic.stress):
+
+    v' = v (1 - s / |v|)   if |v| > s,      v' = 0 otherwise (the parcel sticks),
+    s  = a_w dt / (1 + D_p dt).                                                  (F2)
+
+The time loop applies (F2) to the predicted velocity, before the parcels move, with tau_p the
+granular pressure phi of the previous step's implicit packing solve interpolated to the
+parcels (the HC stress of the parcel's eps_p on the first step).  Off (mu_w = 0) it is not
+evaluated at all.  It models the quasi-2D gap, so it is an error in 3D, where the front and
+back walls are in the mesh.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["SideWallFriction", "make_side_wall_friction", "janssen_stress"]
+
+
+class SideWallFriction:
+    """Coulomb friction against the two walls of a quasi-2D gap of depth D (eqs F1, F2)."""
+
+    def __init__(self, mu_w, depth, janssen_k=1.0):
+        for key, val in (("walls.mu_w", mu_w), ("walls.janssen_k", janssen_k)):
+            if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
+                raise ValueError(f"{key} = {val!r}; allowed: a number >= 0")
+        if not (depth is not None and depth > 0):
+            raise ValueError(f"side-wall friction needs the quasi-2D gap: geometry.depth = "
+                             f"{depth!r}; allowed: > 0 (m), on a 2D mesh")
+        self.mu_w, self.depth, self.janssen_k = float(mu_w), float(depth), float(janssen_k)
+        self.active = self.mu_w > 0 and self.janssen_k > 0
+
+    def deceleration(self, tau_p, eps_p, rho_p):
+        """a_w = 2 mu_w K tau_p / (D eps_p rho_p) per parcel (F1), m/s^2; tau_p < 0 gives 0."""
+        eps = np.maximum(np.asarray(eps_p, float), 1e-8)
+        return 2.0 * self.mu_w * self.janssen_k * np.maximum(tau_p, 0.0) / (
+            self.depth * eps * rho_p)
+
+    def apply(self, v, tau_p, eps_p, rho_p, D_p, dt):
+        """The velocities after one step of wall friction (F2); v is (N, 2), not modified."""
+        v = np.asarray(v, float)
+        s = self.deceleration(tau_p, eps_p, rho_p) * dt / (1.0 + np.asarray(D_p) * dt)
+        speed = np.linalg.norm(v, axis=1)
+        keep = np.where(speed > s, 1.0 - s / np.maximum(speed, 1e-300), 0.0)
+        return v * keep[:, None]
+
+
+def janssen_stress(rho_p, eps_p, g, depth, mu_w, janssen_k=1.0):
+    """The saturated stress of a resting column held by the two walls alone,
+    tau_inf = rho_p eps_p g D / (2 mu_w K) (Pa): (F1) with a_w = g."""
+    return rho_p * eps_p * g * depth / (2.0 * mu_w * janssen_k)
+
+
+def make_side_wall_friction(case, gdim):
+    """The case's side-wall friction (walls.mu_w, walls.janssen_k), or None when off."""
+    coeffs = case.walls.coeffs
+    mu_w = coeffs.get("mu_w", 0.0)
+    k = coeffs.get("janssen_k", 1.0)
+    if not mu_w:
+        return None
+    if gdim != 2:
+        raise ValueError(f"walls.mu_w = {mu_w!r} with geometry.dim = {gdim}: side-wall friction "
+                         "models the quasi-2D gap; allowed: walls.mu_w = 0 in 3D (the front and "
+                         "back walls are in the mesh there)")
+    fr = SideWallFriction(mu_w, case.geometry.depth, k)
+    return fr if fr.active else None

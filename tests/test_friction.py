@@ -1,0 +1,114 @@
+"""Side-wall friction (fempic.friction, walls.mu_w): Coulomb friction against the front and back
+walls of the quasi-2D gap.
+
+References:
+1. Kinematics of Coulomb friction: a body sliding with a constant friction deceleration a
+   slows as v(t) = v0 - a t and stays at rest from t = v0 / a on (exact for (F2), which
+   integrates the frozen-a step exactly; round-off tolerance).
+2. Janssen's slice balance (Janssen 1895) for a column between two walls a gap D apart:
+   d(tau)/dz = rho_p eps_p g' - 2 mu_w K tau / D, z the depth below the free surface, g' the
+   buoyancy-reduced gravity; for uniform eps_p, tau = tau_inf (1 - exp(-z / lambda)) with
+   tau_inf = rho_p eps_p g' D / (2 mu_w K) and lambda = D / (2 mu_w K).  A bed that settles
+   from a suspension slides down the walls while it forms, so the friction is mobilised
+   upwards everywhere, as Janssen assumes.  The granular pressure of the settled bed (phi,
+   fempic.stress) is compared with the balance integrated on the bed's own measured eps_p
+   profile.
+"""
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from mpi4py import MPI
+
+from fempic.case import CaseError, load_case
+from fempic.friction import SideWallFriction, janssen_stress
+from fempic.simulation import G, Simulation
+
+
+def test_coulomb_slide_and_stick():
+    fr = SideWallFriction(mu_w=0.4, depth=0.015)
+    rho_p, eps, tau = 2474.0, 0.55, 150.0
+    a = fr.deceleration(tau, eps, rho_p)
+    assert a == pytest.approx(2 * 0.4 * 150.0 / (0.015 * 0.55 * 2474.0), rel=1e-14)   # (F1)
+    dt = 1e-4
+    v0 = np.array([[0.3, -0.4]])                  # |v0| = 0.5 m/s
+    v = v0.copy()
+    for n in range(1, 1000):
+        v = fr.apply(v, np.array([tau]), np.array([eps]), rho_p, np.zeros(1), dt)
+        exact = max(0.5 - a * n * dt, 0.0)
+        assert np.linalg.norm(v) == pytest.approx(exact, abs=1e-12)
+        if exact > 0:                             # direction kept while sliding
+            assert np.allclose(v / np.linalg.norm(v), v0 / 0.5, atol=1e-12)
+    assert np.all(v == 0.0)                       # stuck: 0.5 m/s / a = 0.085 s < 0.1 s
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(0.0, 2.0), st.floats(0.0, 5e3), st.floats(0.05, 0.64), st.floats(0.0, 500.0),
+       st.floats(-2.0, 2.0), st.floats(-2.0, 2.0))
+def test_friction_never_accelerates_nor_reverses(mu_w, tau, eps, D, vx, vy):
+    fr = SideWallFriction(mu_w=mu_w, depth=0.015)
+    v = np.array([[vx, vy]])
+    w = fr.apply(v, np.array([tau]), np.array([eps]), 2474.0, np.array([D]), 5e-4)
+    assert np.linalg.norm(w) <= np.linalg.norm(v) + 1e-15
+    assert float(np.dot(w[0], v[0])) >= 0.0       # Coulomb friction stops, never pushes back
+
+
+def test_side_wall_friction_is_a_quasi_2d_model():
+    with pytest.raises(CaseError, match="walls.mu_w"):
+        load_case("demos/cases/cylinder_small.toml", ["walls.mu_w=0.3", "geometry.dim=3"])
+    with pytest.raises(CaseError, match="walls.mu_w"):
+        load_case("demos/cases/cylinder_small.toml", ["walls.mu_w=-0.1"])
+
+
+MU_W = 0.5
+OVERRIDES = ["obstacle.shape=none", "outlet.model=closed", "outlet.width=0.01",
+             "geometry.width=0.02", "geometry.height=0.06", "geometry.feed_height=0.0025",
+             "geometry.outlet_height=0.0025", "mesh.size=0.0025", "mesh.size_obstacle=0.0025",
+             "particles.per_parcel=2000", "particles.eps_init=0.4", "observe.lines_y=[0.01]",
+             "time.dt=1e-3", f"walls.mu_w={MU_W}"]
+
+
+@pytest.fixture(scope="module")
+def janssen_bed():
+    comm = MPI.COMM_WORLD
+    case = load_case("demos/cases/cylinder_small.toml", OVERRIDES)
+    sim = Simulation(case, comm=comm)
+    for _ in range(400):
+        sim.step()
+    return sim
+
+
+def test_settled_bed_follows_janssen(janssen_bed):
+    sim = janssen_bed
+    case = sim.case
+    par, D = case.particles, case.geometry.depth
+    g_eff = G * (1.0 - case.gas.density / par.density)
+    # the bed's vertical profile on the centre line: eps_p and phi from the P1 fields
+    y_top = sim.comm.allreduce(np.percentile(sim.parcels.x[:, 1], 99.5), op=MPI.MAX)
+    y_bot = -case.geometry.outlet_height
+    ys = np.linspace(y_bot + 1e-4, y_top, 400)
+    pts = np.stack([np.zeros_like(ys), ys], axis=1)
+    cells = sim.locator.locate(pts)
+    lam = sim.locator.barycentric(pts, cells)
+    eps = sim.interp.value(sim.eps_p, cells, lam)
+    phi = sim.interp.value(sim.phi, cells, lam)
+    # Janssen's balance integrated downward from the surface on the measured eps profile
+    z = y_top - ys[::-1]
+    e = eps[::-1]
+    tau = np.zeros_like(z)
+    lam_j = D / (2.0 * MU_W)
+    for i in range(1, z.size):                    # exact step for piecewise-constant eps
+        t_inf = par.density * 0.5 * (e[i] + e[i - 1]) * g_eff * lam_j
+        tau[i] = t_inf + (tau[i - 1] - t_inf) * math.exp(-(z[i] - z[i - 1]) / lam_j)
+    tau = tau[::-1]
+    hydro = np.concatenate([[0.0], np.cumsum(par.density * 0.5 * (e[1:] + e[:-1]) * g_eff
+                                              * np.diff(z))])[::-1]
+    print(f"\njanssen: bed {1e3 * (y_top - y_bot):.1f} mm, lambda {1e3 * lam_j:.1f} mm, "
+          f"bottom phi {phi[0]:.1f} Pa, Janssen {tau[0]:.1f}, hydrostatic {hydro[0]:.1f}, "
+          f"tau_inf {janssen_stress(par.density, eps[0], g_eff, D, MU_W):.1f}")
+    # the reference only holds in the bed (phi of a loose surface layer is the HC stress of
+    # its eps, not a wall-held weight): compare over the lower 3/4 of the bed
+    deep = ys < y_bot + 0.75 * (y_top - y_bot)
+    assert hydro[0] > 1.8 * tau[0]                # the column is tall enough to tell them apart
+    assert np.allclose(phi[deep], tau[deep], rtol=0.15), np.c_[ys, phi, tau][deep][::40]
