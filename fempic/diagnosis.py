@@ -9,7 +9,8 @@ fempic.run.run_case and read fempic.measured files.
 
 Effect names (interfaces.md): parameter mis-sets use the case key's last part and the true
 value, `eps_cp=0.62`, `p_s=8`, `beta=4`, `r_n=0.5`, `r_t=0.5`, `diameter=9e-5`.  Physics
-extensions (`side_wall_friction`, ...) are not implemented yet and are refused by name.
+extensions switch a term of the solver on with its parameter: `side_wall_friction=MU_W`
+(walls.mu_w, fempic.friction).
 """
 from __future__ import annotations
 
@@ -23,16 +24,19 @@ from fempic.measured import load_measured, write_measured
 #: parameter effects: name -> dotted case key
 PARAMETER_EFFECTS = {"eps_cp": "particles.eps_cp", "p_s": "stress.p_s", "beta": "stress.beta",
                      "r_n": "walls.r_n", "r_t": "walls.r_t", "diameter": "particles.diameter"}
+#: physics extensions: name -> the case key of its parameter (the term is off at 0)
+PHYSICS_EFFECTS = {"side_wall_friction": "walls.mu_w"}
+EFFECTS = {**PARAMETER_EFFECTS, **PHYSICS_EFFECTS}
 
 
 def apply_effects(case, effects):
     """The case with each named effect set to its true value (CaseError for unknown names)."""
     over = {}
     for name, value in effects.items():
-        if name not in PARAMETER_EFFECTS:
-            raise CaseError(f"--effect {name}={value!r}: unknown or not yet implemented effect; "
-                            f"allowed: {', '.join(PARAMETER_EFFECTS)}")
-        over[PARAMETER_EFFECTS[name]] = value
+        if name not in EFFECTS:
+            raise CaseError(f"--effect {name}={value!r}: unknown effect; "
+                            f"allowed: {', '.join(EFFECTS)}")
+        over[EFFECTS[name]] = value
     return apply_overrides(case, over) if over else case
 
 

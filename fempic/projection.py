@@ -155,25 +155,6 @@ class Projector:
             self._A, self._ksp = A, ksp
         return self._ksp
 
-    def unfilter(self, f):
-        """The inverse of the filter: (M_L + L^2 K) f / M_L, a P1 Function (f if L == 0).
-
-        Used for the packing correction: the implicit packing balances the *filtered* volume
-        fraction, but the parcels move the raw one, whose filtered change is F(raw change).
-        Moving the parcels with the gradient of F^-1 phi makes the filtered change the one the
-        packing equation asked for (exactly for uniform coefficients)."""
-        if self.length == 0.0:
-            return f
-        self._solver()
-        src = fem.Function(self.Q1)
-        src.x.array[:] = f.x.array
-        out = fem.Function(self.Q1)
-        self._A.mult(compat.petsc_vector(src), compat.petsc_vector(out))
-        n = self.n_owned
-        out.x.array[:n] /= self.m[:n]
-        compat.scatter_forward(out)
-        return out
-
     def filter(self, f):
         """Solve (M_L + L^2 K) f_s = M_L f; returns a new P1 Function (f itself if L == 0)."""
         if self.length == 0.0:

@@ -53,5 +53,9 @@ def test_effects_map_to_case_keys_and_unknown_ones_are_refused():
     case = load_case("demos/cases/cylinder_small.toml")
     c2 = diagnosis.apply_effects(case, {"eps_cp": 0.62, "p_s": 8.0})
     assert c2.particles.eps_cp == 0.62 and c2.stress.p_s == 8.0
-    with pytest.raises(CaseError, match="side_wall_friction"):
-        diagnosis.apply_effects(case, {"side_wall_friction": 0.3})
+    c3 = diagnosis.apply_effects(case, {"side_wall_friction": 0.3})
+    assert c3.walls.coeffs["mu_w"] == 0.3 and case.walls.coeffs["mu_w"] == 0.0
+    with pytest.raises(CaseError, match="wall_friction_typo"):
+        diagnosis.apply_effects(case, {"wall_friction_typo": 0.3})
+    with pytest.raises(CaseError, match="walls.mu_w"):               # range-checked as the key
+        diagnosis.apply_effects(case, {"side_wall_friction": -1.0})

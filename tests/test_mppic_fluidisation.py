@@ -14,20 +14,20 @@ References:
 1. whole-bed vertical momentum balance at steady state (eq. 2 + eq. 4 summed over the bed):
    dp + tau_b = W, where tau_b is the granular pressure the distributor carries: the packing
    solve's phi = tau_p(eps^{n+1}) averaged over the distributor (checked against eq. 9 written
-   out below on the filtered eps_p there: equal to 0.1 Pa).  Tolerance 5 % of W.  Measured:
-   dp + tau_b is 2.3-3.9 % (8-13 Pa) below W at all four levels, a steady deficit (the levels
-   are steady to ~1 Pa) that is not yet explained: the parcels feel the packing force through
-   grad phi in their velocity but are displaced with the deconvolved F^-1 phi, whose trace on
-   the distributor is 1-30 % above phi, and the unfiltered parcel eps_p reaches 0.64-0.75 near
-   the distributor while the filtered field stays <= 0.534 (printed).
+   out below on the filtered eps_p there: equal within 2 %, the filtered eps_p the parcels
+   realise differing from the packing's target by the filter's damping of the correction).
+   Tolerance 5 % of W.  Measured: dp + tau_b is 2.4-3.7 % (8-12 Pa) below W at all four
+   levels, a steady deficit (the levels are steady to ~1 Pa) that is not yet explained; the
+   unfiltered parcel eps_p reaches 0.64-0.78 near the distributor while the filtered field
+   stays <= 0.533 (printed).
 2. below U_mf the pressure drop is the drag of the model's Ergun branch (eq. 7; the bed is
    at eps_p > 0.85 eps_cp, pure Ergun, except its surface):
        dp = int [180 mu eps_p^2 U / (eps_g^3 d^2) + 2 rho_g eps_p U^2 / (eps_g^3 d)] dy
    evaluated on the bed's measured eps_p field (P1, nodal quadrature, / width).  Tolerance
    10 %: the gas's beta is the filtered deposit of the parcels' m D (eps at the parcel), not
    rho_p eps_p D(eps_p) of the filtered field; they differ within a filter length (4 mm) of
-   the bed surface and of the distributor, where eps_p varies most.  Measured: -8.5 % and
-   -9.2 % (the same integrand on the unfiltered eps_p gives +42 % and +59 %, and the bed's
+   the bed surface and of the distributor, where eps_p varies most.  Measured: -0.7 % and
+   -6.9 % (the same integrand on the unfiltered eps_p gives +42 % and +59 %, and the bed's
    mean eps_p = 0.536 over its height, the issue's "L dp/L(mean eps_p)", gives +63 %: this bed
    is not uniform, the Table 3 stress lets it compress from ~0.45 at the top to 0.53 at the
    bottom, and eps_p^2 / eps_g^3 is convex).
@@ -124,12 +124,10 @@ def sweep():
                 fem.form(sim.eps_p * ds(TAGS["outlet"])))) / W_
             phi_b = comm.allreduce(fem.assemble_scalar(fem.form(sim.phi * ds(TAGS["outlet"])))) / W_
             raw_max = comm.allreduce(raw.max(initial=0.0), op=MPI.MAX)
-            phi_u = comm.allreduce(fem.assemble_scalar(fem.form(
-                sim.proj.unfilter(sim.phi) * ds(TAGS["outlet"])))) / W_
-            acc.append((U, dp, ergun, tau_p(case, eps_b), eps_b, phi_b, ergun_raw, raw_max, phi_u))
-        U, dp, ergun, tau_b, eps_b, phi_b, ergun_raw, raw_max, phi_u = np.mean(acc, axis=0)
+            acc.append((U, dp, ergun, tau_p(case, eps_b), eps_b, phi_b, ergun_raw, raw_max))
+        U, dp, ergun, tau_b, eps_b, phi_b, ergun_raw, raw_max = np.mean(acc, axis=0)
         rows.append(dict(k=k, U=U, dp=dp, ergun=ergun, tau_b=tau_b, eps_b=eps_b, phi_b=phi_b,
-                         ergun_raw=ergun_raw, raw_max=raw_max, phi_u=phi_u))
+                         ergun_raw=ergun_raw, raw_max=raw_max))
     out = dict(rows=rows, weight=weight, U_mf=U_mf, eps_mean=eps_mean, L=L)
     print(f"\nfluidisation: W = {weight:.2f} Pa, L = {L * 1e3:.2f} mm, mean eps_p = "
           f"{eps_mean:.4f}, analytic U_mf = {U_mf * 1e3:.3f} mm/s")
@@ -138,7 +136,7 @@ def sweep():
               f" Ergun(eps field) = {r['ergun']:7.2f}, eps_b = {r['eps_b']:.4f}, "
               f"tau_p(eps_b) = {r['tau_b']:6.2f}, phi_b = {r['phi_b']:6.2f}, dp + phi_b = "
               f"{r['dp'] + r['phi_b']:7.2f}, Ergun(raw eps) = {r['ergun_raw']:7.2f}, "
-              f"raw eps max {r['raw_max']:.3f}, F^-1 phi at the bottom {r['phi_u']:.2f}")
+              f"raw eps max {r['raw_max']:.3f}")
     return out
 
 
@@ -163,10 +161,11 @@ def test_pressure_drop_below_umf_follows_ergun(sweep):
 
 @pytest.mark.xfail(strict=True, reason=(
     "no sharp U_mf: dp saturates below the bed weight W because the Harris-Crighton granular "
-    "pressure (Table 3, p_s = 100 Pa) still carries tau_p(eps_b) = 65 Pa = 19 % of W at 2.8 "
-    "U_mf (dp = 258 Pa, W = 336 Pa; dp + tau_p(eps_b) = W holds to 4 %); with p_s <= 10 Pa, "
-    "which would make tau_p negligible, an open bug appears: the parcels pile into a surface "
-    "crust whose unfiltered eps_p is 1.0-1.6 while the filtered eps_p stays <= eps_cp"))
+    "pressure (Table 3, p_s = 100 Pa) still carries tau_p(eps_b) = 64 Pa = 19 % of W at 2.8 "
+    "U_mf (dp = 259 Pa, W = 336 Pa; dp + tau_p(eps_b) = W holds to 4 %); with p_s = 1 Pa, which "
+    "makes tau_p negligible, an open bug appears: the parcels pile into a surface crust whose "
+    "unfiltered eps_p is 1.2-1.4 while the filtered eps_p stays <= eps_cp (bed mean 0.72); "
+    "at p_s = 1 Pa and a 2 mm filter dp reaches 1.04 W at 3.4 U_mf, the crust remaining"))
 def test_fluidised_pressure_drop_equals_weight(sweep):
     W = sweep["weight"]
     above = [r for r in sweep["rows"] if r["U"] > 1.2 * sweep["U_mf"]]

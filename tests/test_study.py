@@ -153,12 +153,12 @@ def test_three_zones_around_the_cylinder(eps_cp_pair):
     assert s["k"] > 1, s["k_detail"]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "m_dot FALLS with eps_cp in fempic's reduced case, opposite to the paper (k rises too, "
-    "the paper's falls): measured m_dot = 770, 715, 421 kg/(m^2 s) (+-18, 17, 2) and k = 0.81, "
-    "0.94, 1.13 at eps_cp = 0.56, 0.60, 0.64 (0.5 s, last 0.2 s averaged); eps_init = eps_feed "
-    "= 0.55 stay fixed while eps_cp varies; see docs/paper-comparison.md"))
 def test_m_dot_rises_with_eps_cp(eps_cp_pair):
+    """The paper: m_dot rises with eps_cp (its Fig. 8 and Table 4: a higher eps_cp needs a lower
+    p_s for the same flux).  Measured (0.4 s, last 0.15 s):
+    see docs/paper-comparison.md; a 0.6 s sweep gave 279.6 +- 3.8 and 403.8 +- 1.1 kg/(m^2 s)
+    at 0.60 and 0.64.  (Before the packing correction moved parcels with the velocity they
+    keep, m_dot *fell* with eps_cp: 715 and 421.)"""
     (r0, _), (r1, _) = eps_cp_pair[0.60], eps_cp_pair[0.64]
     # the rise must exceed twice the combined batch-means error of the two m_dot (2 sigma)
     assert r1["m_dot"] - r0["m_dot"] > 2 * math.hypot(r0["m_dot_err"], r1["m_dot_err"]), (
