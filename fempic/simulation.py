@@ -16,6 +16,9 @@ One step, dt, in the order the data flows (paper eqs 1-9):
    bound, so fempic takes the fully implicit form.  For a uniform gas velocity the two sides
    are equal and opposite to round-off; otherwise they differ by the P2 -> parcel -> P1
    interpolation, O(h^2).)
+   Optional model extension (``walls.mu_w`` > 0, fempic.friction): Coulomb friction against
+   the front and back walls of the quasi-2D gap acts on v* here, before the move, with the
+   previous step's granular pressure phi, so that a parcel it holds does not move;
 4. **move and walls**: x* = x + dt v*, reflections with r_n, r_t, exits counted, migration;
 5. **feed**: the silo tops up the feed band, with no more parcels than have left;
 6. **packing** (eq 9's gradient, implicit): the predicted, filtered eps* is projected, the
@@ -25,8 +28,8 @@ One step, dt, in the order the data flows (paper eqs 1-9):
    one it moved with.  (fempic moved the positions with grad(F^-1 phi) before, F the
    projection's filter, so that the filtered eps_p realised the packing's target exactly; the
    velocity and the displacement then differed: a still bed kept a stored v_y of -5.8 mm/s,
-   and in a draining bed that spurious particle flux eps_p v_p made the gas flow up through
-   the bed and aerate it, tripling the discharge.  docs/coupling.md has the numbers.)
+   and a draining bed discharged 2.0 times faster (1.6 times in vacuum) than with one
+   correction.  docs/coupling.md has the numbers.)
 7. **parcels -> mesh**: eps_p, so eps_g = 1 - eps_p, and the particle volume flux eps_p v_p,
    whose divergence is d(eps_g)/dt in the gas continuity equation;
 8. **gas step** (fempic.gas), without convection: in the dense regime the gas inertia

@@ -33,7 +33,10 @@ References:
    bottom, and eps_p^2 / eps_g^3 is convex).
 3. above U_mf the bed is fluidised: dp = W (issue 3, item 11), and the U where dp reaches W
    is the analytic U_mf (fempic.drag.minimum_fluidisation_velocity at the bed's mean eps_p)
-   within 10 %.
+   within 10 %.  In the 25 mm bed Table 3's granular pressure keeps ~19 % of W on the
+   distributor at 2.8 U_mf (xfail below).  A 100 mm bed (W = 1324 Pa) aerated at 1.5 and
+   3.6 U_mf: tau_b falls to 56 Pa (4.2 % of W) and dp = 1283 Pa = 0.969 W, dp + tau_b =
+   1.011 W: dp = W within 5 % (test_deep_fluidised_bed_carries_its_weight_on_the_gas).
 """
 import math
 
@@ -48,13 +51,21 @@ from fempic.drag import minimum_fluidisation_velocity
 from fempic.geometry import TAGS
 from fempic.simulation import Simulation
 
-W_, H, HF, HO, LB, EPS0 = 0.02, 0.05, 0.0025, 0.0025, 0.025, 0.56
-OVERRIDES = ["obstacle.shape=none", "outlet.model=distributor", f"outlet.width={W_}",
-             f"geometry.width={W_}", f"geometry.height={H}", f"geometry.feed_height={HF}",
-             f"geometry.outlet_height={HO}", "mesh.size=0.0025", "mesh.size_obstacle=0.0025",
-             "particles.per_parcel=2000", "particles.eps_init=0.01", "observe.lines_y=[0.01]"]
-LEVELS = (0.5, 0.8, 1.5, 2.5)      # aeration levels, in units of the analytic U_mf
-N_LEVEL, N_AVG = 200, 100          # steps per level, of which the last N_AVG are averaged
+W_, HF, HO, EPS0 = 0.02, 0.0025, 0.0025, 0.56
+SHALLOW = dict(H=0.05, LB=0.025, per_parcel=2000, levels=(0.5, 0.8, 1.5, 2.5), n_level=200,
+               n_avg=100)
+# A bed four times as deep (W = 1324 Pa): the granular pressure a fluidised bed still puts on
+# the distributor, tau_p(eps_b) ~ 65-70 Pa at ~3 U_mf with Table 3's stress whatever the bed
+# depth, is then ~5 % of W instead of ~19 %.  Coarser parcels keep the count at ~4400.
+DEEP = dict(H=0.17, LB=0.1, per_parcel=6000, levels=(1.5, 3.0), n_level=400, n_avg=150)
+
+
+def _overrides(H, per_parcel):
+    return ["obstacle.shape=none", "outlet.model=distributor", f"outlet.width={W_}",
+            f"geometry.width={W_}", f"geometry.height={H}", f"geometry.feed_height={HF}",
+            f"geometry.outlet_height={HO}", "mesh.size=0.0025", "mesh.size_obstacle=0.0025",
+            f"particles.per_parcel={per_parcel}", "particles.eps_init=0.01",
+            "observe.lines_y=[0.01]"]
 
 
 def tau_p(case, eps):
@@ -72,10 +83,11 @@ def _inflow(U):
     return f
 
 
-@pytest.fixture(scope="module")
-def sweep():
+def run_sweep(H, LB, per_parcel, levels, n_level, n_avg):
+    """Lay a bed LB high, settle it 0.1 s without gas, then aerate it at each level (units of
+    the analytic U_mf) for n_level steps, averaging the last n_avg."""
     comm = MPI.COMM_WORLD
-    case = load_case("demos/cases/cylinder_small.toml", OVERRIDES)
+    case = load_case("demos/cases/cylinder_small.toml", _overrides(H, per_parcel))
     sim = Simulation(case, comm=comm)
     par, gas, depth = case.particles, case.gas, case.geometry.depth
     s = math.sqrt(sim.v_parcel / (EPS0 * depth))
@@ -101,12 +113,12 @@ def sweep():
     p_bottom = fem.form(sim.gas.p * ds(TAGS["outlet"]))
     mu, d, rho_g = gas.viscosity, par.diameter, gas.density
     rows = []
-    for k in LEVELS:
+    for k in levels:
         sim.gas.set_velocity(TAGS["outlet"], _inflow(k * U_mf / (1.0 - eps_mean)))
         acc = []
-        for i in range(N_LEVEL):
+        for i in range(n_level):
             sim.step()
-            if i < N_LEVEL - N_AVG:
+            if i < n_level - n_avg:
                 continue
             dp = comm.allreduce(fem.assemble_scalar(p_bottom)) / W_
             U = -sim.gas.flux(TAGS["outlet"]) / W_
@@ -129,7 +141,7 @@ def sweep():
         rows.append(dict(k=k, U=U, dp=dp, ergun=ergun, tau_b=tau_b, eps_b=eps_b, phi_b=phi_b,
                          ergun_raw=ergun_raw, raw_max=raw_max))
     out = dict(rows=rows, weight=weight, U_mf=U_mf, eps_mean=eps_mean, L=L)
-    print(f"\nfluidisation: W = {weight:.2f} Pa, L = {L * 1e3:.2f} mm, mean eps_p = "
+    print(f"\nfluidisation ({1e3 * LB:g} mm bed): W = {weight:.2f} Pa, L = {L * 1e3:.2f} mm, mean eps_p = "
           f"{eps_mean:.4f}, analytic U_mf = {U_mf * 1e3:.3f} mm/s")
     for r in rows:
         print(f"  U = {r['U'] * 1e3:7.3f} mm/s ({r['U'] / U_mf:.2f} U_mf): dp = {r['dp']:7.2f} Pa,"
@@ -138,6 +150,16 @@ def sweep():
               f"{r['dp'] + r['phi_b']:7.2f}, Ergun(raw eps) = {r['ergun_raw']:7.2f}, "
               f"raw eps max {r['raw_max']:.3f}")
     return out
+
+
+@pytest.fixture(scope="module")
+def sweep():
+    return run_sweep(**SHALLOW)
+
+
+@pytest.fixture(scope="module")
+def deep():
+    return run_sweep(**DEEP)
 
 
 def test_bed_momentum_balance(sweep):
@@ -157,6 +179,20 @@ def test_pressure_drop_below_umf_follows_ergun(sweep):
         assert r["dp"] == pytest.approx(r["ergun"], rel=0.10), r
     # and it rises with U
     assert below[1]["dp"] > below[0]["dp"] * 1.3
+
+
+def test_deep_fluidised_bed_carries_its_weight_on_the_gas(deep):
+    """Well above U_mf the gas carries the bed: dp = W within 5 % (the issue's tolerance class;
+    the granular pressure left on the distributor, tau_b ~ 70 Pa, is the model's own, eq. 9 at
+    the expanded bed's eps_b, ~5 % of this W), and the whole-bed balance dp + tau_b = W holds
+    within 3 %.  Measured: see docs/verification.md."""
+    W = deep["weight"]
+    above = [r for r in deep["rows"] if r["U"] > 2.5 * deep["U_mf"]]
+    assert above
+    for r in above:
+        assert r["dp"] == pytest.approx(W, rel=0.05), r
+        assert r["dp"] + r["phi_b"] == pytest.approx(W, rel=0.03), r
+        assert r["phi_b"] < 0.06 * W, r
 
 
 @pytest.mark.xfail(strict=True, reason=(
