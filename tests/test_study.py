@@ -137,12 +137,12 @@ def eps_cp_pair(tmp_path_factory):
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "fempic shows no stagnant zone above the reduced case's cylinder: measured stagnant area 0 "
-    "(|v_p| < 5 % v_far nowhere above it; the slowest cells above the cylinder move at ~0.25 "
-    "m/s with v_far 0.56 m/s) in runs to 0.5 s and 0.8 s (cylinder_small.toml, and with a "
-    "4.5 mm orifice), k = 0.94 (0.5 s), 1.02 (0.8 s), 0.95 (4.5 mm orifice); the separation "
-    "zone below does appear (12.5-18.8 mm^2).  The paper sees all three zones for every "
-    "obstacle; see docs/paper-comparison.md"))
+    "fempic shows no stagnant zone above the reduced case's cylinder (area 0 in every run): "
+    "with Table 3's p_s = 100 Pa the flow is lopsided (peaks 0.18 vs 0.38 m/s either side of "
+    "the cylinder), k 0.99-1.11, no separation zone (make demo: m_dot 293.8, k 1.008); with "
+    "p_s <= 10 Pa it is symmetric with k 1.12-1.15 and a separation zone of 25-38 mm^2 but the "
+    "cap above moves at ~0.6 v_far; side-wall friction (walls.mu_w 0.1-0.4) gives funnel flow, "
+    "no cap.  The paper sees all three zones for every obstacle; see docs/paper-comparison.md"))
 def test_three_zones_around_the_cylinder(eps_cp_pair):
     row, s = eps_cp_pair[0.60]
     z = s["zones"]
