@@ -253,15 +253,18 @@ class Simulation:
         self._c.x.array[:] = packing_coefficient(self.dt, rho_p, D)
         return self._c
 
-    def _mean_parcel_velocity(self, v, lam):
-        """The local mass-averaged particle velocity (P1) at each parcel (for damping)."""
+    def _local_velocity_statistics(self, v, lam):
+        """At each parcel: the local mass-averaged particle velocity v_bar and the mean square
+        fluctuation <|v - v_bar|^2> (both deposited on P1 with the parcel masses, then
+        interpolated back), for collision damping (fempic.damping)."""
         p = self.parcels
         m = p.mass()
-        mv = self.proj.deposit(m[:, None] * v, p, lam=lam)
-        mm = self.proj.deposit(m, p, lam=lam)
-        vbar = self.interp.value(mv, p.cell, lam) / np.maximum(
-            self.interp.value(mm, p.cell, lam), 1e-300)[:, None]
-        return vbar
+        mm = np.maximum(self.interp.value(self.proj.deposit(m, p, lam=lam), p.cell, lam), 1e-300)
+        v_bar = self.interp.value(self.proj.deposit(m[:, None] * v, p, lam=lam), p.cell,
+                                  lam) / mm[:, None]
+        dev2 = np.sum((v - v_bar) ** 2, axis=1)
+        u_sqr = self.interp.value(self.proj.deposit(m * dev2, p, lam=lam), p.cell, lam) / mm
+        return v_bar, u_sqr
 
     def _gas_at_parcels(self):
         p = self.parcels
@@ -283,8 +286,8 @@ class Simulation:
         a_other = self.g_eff[None, :] - gradp / p.rho[:, None]
         v_star = (p.v + dt * (D[:, None] * vg + a_other)) / (1.0 + D * dt)[:, None]
         if self.damping.active:
-            v_star = self.damping.apply(v_star, self._mean_parcel_velocity(v_star, lam), dt,
-                                        eps_p=eps_p)
+            v_bar, u_sqr = self._local_velocity_statistics(v_star, lam)
+            v_star = self.damping.apply(v_star, v_bar, dt, eps_p=eps_p, u_sqr=u_sqr)
         if self.friction is not None:
             tau_p = (self.stress.tau(eps_p) if self.phi is None
                      else self.interp.value(self.phi, p.cell, lam))

@@ -27,9 +27,9 @@ References:
    10 %: the gas's beta is the filtered deposit of the parcels' m D (eps at the parcel), not
    rho_p eps_p D(eps_p) of the filtered field; they differ within a filter length (4 mm) of
    the bed surface and of the distributor, where eps_p varies most.  Measured: -0.7 % and
-   -6.9 % (the same integrand on the unfiltered eps_p gives +42 % and +59 %, and the bed's
-   mean eps_p = 0.536 over its height, the issue's "L dp/L(mean eps_p)", gives +63 %: this bed
-   is not uniform, the Table 3 stress lets it compress from ~0.45 at the top to 0.53 at the
+   -6.9 % (the same integrand on the unfiltered eps_p gives +34 % and +87 %; the issue's
+   "L dp/L(mean eps_p)" on the bed's mean eps_p = 0.535 over-predicts too: this bed is not
+   uniform, the Table 3 stress lets it compress from ~0.45 at the top to 0.53 at the
    bottom, and eps_p^2 / eps_g^3 is convex).
 3. above U_mf the bed is fluidised: dp = W (issue 3, item 11), and the U where dp reaches W
    is the analytic U_mf (fempic.drag.minimum_fluidisation_velocity at the bed's mean eps_p)
