@@ -79,7 +79,7 @@ def test_model_coefficients():
     with pytest.raises(CaseError, match=r"damping\.tau_D = 0\.0: must be > 0"):
         load_case(SMALL, ["damping.model=relaxation", "damping.tau_D=0"])
     with pytest.raises(CaseError, match=r"damping\.tau_D = 0\.1: unknown key .*relaxation"):
-        load_case(SMALL, ["damping.tau_D=0.1"])          # not a coefficient of model "none"
+        load_case(SMALL, ["damping.model=none", "damping.tau_D=0.1"])   # not a coefficient of "none"
 
 
 BAD = [
