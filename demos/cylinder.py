@@ -96,9 +96,10 @@ if comm.rank == 0:
 # same cylinder at 150 and 96 kg/(m^2 s); k > 1 and the three zones in every case.  The reduced
 # case is not the rig (its orifice sets a different flux), so compare the *kind* of result:
 # a stagnant cap, a fast slip-shear band with k > 1, a separation zone below.  So far fempic
-# shows no stagnant cap (its beads part at the cylinder's stagnation point), and with Table
-# 3's p_s = 100 Pa a lopsided flow (one side about twice as fast); with p_s <= 10 Pa the flow
-# is symmetric, with k > 1 and a separation zone.  docs/paper-comparison.md has the numbers.
+# shows a symmetric flow with k > 1 and a slowed cap and wake, but no stagnant cap (its beads
+# part at the cylinder's stagnation point) and no separation zone at Table 3's p_s.  Without
+# the collision damping of eq. 3 (`--set damping.model=none`) the flow turns lopsided.
+# docs/paper-comparison.md has the numbers.
 
 if comm.rank == 0:
     name, measured, simulated = PAPER["table2"][1]

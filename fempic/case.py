@@ -348,7 +348,8 @@ class Packing(_Family):
 @dataclass(frozen=True)
 class Damping(_Family):
     """Collision damping (eq 3's right-hand side)."""
-    model: str = _spec("relaxation", doc="none | relaxation (eq 3; tau_D estimated unless damping.tau_D)")
+    model: str = _spec("relaxation",
+                       doc="none | relaxation (eq 3; tau_D estimated unless damping.tau_D)")
     coeffs: dict = _spec(default_factory=dict, doc="further coefficients of the model")
 
 

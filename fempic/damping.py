@@ -8,10 +8,10 @@ tau_D.  For parcels this is a relaxation of each parcel's velocity towards v_bar
 
 for v_bar and tau_D frozen over the step.  Selected by ``damping.model``:
 
-- ``"none"``: no damping (the default in demos/cases).
-- ``"relaxation"``: the exponential relaxation above.  tau_D is the coefficient
-  ``damping.tau_D`` (s) when given; otherwise it is estimated per parcel from the local
-  volume fraction and velocity fluctuation (see :meth:`Relaxation.collision_time`).
+- ``"none"``: no damping.
+- ``"relaxation"`` (the default, as in demos/cases): the exponential relaxation above.  tau_D
+  is the coefficient ``damping.tau_D`` (s) when given; otherwise it is estimated per parcel
+  from the local volume fraction and velocity fluctuation (:meth:`Relaxation.collision_time`).
 
 The caller supplies v_bar at the parcels (the projected mass-averaged particle velocity,
 interpolated back), and for the estimated tau_D also eps_p and the mean square velocity

@@ -143,12 +143,12 @@ def eps_cp_pair(tmp_path_factory):
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "fempic shows no stagnant zone above the reduced case's cylinder (area 0 in every run): "
-    "with Table 3's p_s = 100 Pa the flow is lopsided (peaks 0.18 vs 0.38 m/s either side of "
-    "the cylinder), k 0.99-1.11, no separation zone (make demo: m_dot 293.8, k 1.008); with "
-    "p_s <= 10 Pa it is symmetric with k 1.12-1.15 and a separation zone of 25-38 mm^2 but the "
-    "cap above moves at ~0.6 v_far; side-wall friction (walls.mu_w 0.1-0.4) gives funnel flow, "
-    "no cap.  The paper sees all three zones for every obstacle; see docs/paper-comparison.md"))
+    "fempic shows no stagnant zone above the reduced case's cylinder (area 0 in every run) and, "
+    "with the shipped collision damping, no separation zone either: the flow is symmetric "
+    "(peaks 0.349 / 0.353 m/s), k = 1.22 > 1, but the cap above and the wake below move at "
+    "0.12-0.15 m/s, 40-50 % of v_far = 0.29 m/s, not below 5 %; without damping the flow is "
+    "lopsided; side-wall friction (walls.mu_w 0.1-0.4) gives funnel flow, no cap.  The paper "
+    "sees all three zones for every obstacle; see docs/paper-comparison.md"))
 def test_three_zones_around_the_cylinder(eps_cp_pair):
     row, s = eps_cp_pair[0.60]
     z = s["zones"]
