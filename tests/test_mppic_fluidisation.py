@@ -16,9 +16,9 @@ References:
    solve's phi = tau_p(eps^{n+1}) averaged over the distributor (checked against eq. 9 written
    out below on the filtered eps_p there: equal within 2 %, the filtered eps_p the parcels
    realise differing from the packing's target by the filter's damping of the correction).
-   Tolerance 5 % of W.  Measured: dp + tau_b is 2.4-3.7 % (8-12 Pa) below W at all four
+   Tolerance 5 % of W.  Measured: dp + tau_b is 2.5-4.3 % (8-14 Pa) below W at all four
    levels, a steady deficit (the levels are steady to ~1 Pa) that is not yet explained; the
-   unfiltered parcel eps_p reaches 0.64-0.78 near the distributor while the filtered field
+   unfiltered parcel eps_p reaches 0.62-0.84 near the distributor while the filtered field
    stays <= 0.533 (printed).
 2. below U_mf the pressure drop is the drag of the model's Ergun branch (eq. 7; the bed is
    at eps_p > 0.85 eps_cp, pure Ergun, except its surface):
@@ -26,17 +26,18 @@ References:
    evaluated on the bed's measured eps_p field (P1, nodal quadrature, / width).  Tolerance
    10 %: the gas's beta is the filtered deposit of the parcels' m D (eps at the parcel), not
    rho_p eps_p D(eps_p) of the filtered field; they differ within a filter length (4 mm) of
-   the bed surface and of the distributor, where eps_p varies most.  Measured: -0.7 % and
-   -6.9 % (the same integrand on the unfiltered eps_p gives +34 % and +87 %; the issue's
+   the bed surface and of the distributor, where eps_p varies most.  Measured: -0.1 % and
+   -6.2 % (the same integrand on the unfiltered eps_p gives +34 % and +135 %; the issue's
    "L dp/L(mean eps_p)" on the bed's mean eps_p = 0.535 over-predicts too: this bed is not
    uniform, the Table 3 stress lets it compress from ~0.45 at the top to 0.53 at the
    bottom, and eps_p^2 / eps_g^3 is convex).
 3. above U_mf the bed is fluidised: dp = W (issue 3, item 11), and the U where dp reaches W
    is the analytic U_mf (fempic.drag.minimum_fluidisation_velocity at the bed's mean eps_p)
-   within 10 %.  In the 25 mm bed Table 3's granular pressure keeps ~19 % of W on the
+   within 10 %.  In the 25 mm bed Table 3's granular pressure keeps ~20 % of W on the
    distributor at 2.8 U_mf (xfail below).  A 100 mm bed (W = 1324 Pa) aerated at 1.5 and
-   3.6 U_mf: tau_b falls to 56 Pa (4.2 % of W) and dp = 1283 Pa = 0.969 W, dp + tau_b =
-   1.011 W: dp = W within 5 % (test_deep_fluidised_bed_carries_its_weight_on_the_gas).
+   3.6 U_mf: tau_b falls to 56 Pa (4.3 % of W) and dp = 1270 Pa = 0.959 W, dp + tau_b =
+   1.002 W: dp = W within 5 % (test_deep_fluidised_bed_carries_its_weight_on_the_gas).
+   (All with the shipped collision damping; without it: 0.969 W and 1.011 W.)
 """
 import math
 
@@ -197,10 +198,10 @@ def test_deep_fluidised_bed_carries_its_weight_on_the_gas(deep):
 
 @pytest.mark.xfail(strict=True, reason=(
     "no sharp U_mf: dp saturates below the bed weight W because the Harris-Crighton granular "
-    "pressure (Table 3, p_s = 100 Pa) still carries tau_p(eps_b) = 64 Pa = 19 % of W at 2.8 "
-    "U_mf (dp = 259 Pa, W = 336 Pa; dp + tau_p(eps_b) = W holds to 4 %); with p_s = 1 Pa, which "
+    "pressure (Table 3, p_s = 100 Pa) still carries tau_p(eps_b) = 66 Pa = 20 % of W at 2.8 "
+    "U_mf (dp = 256 Pa, W = 336 Pa; dp + tau_p(eps_b) = W holds to 4.3 %); with p_s = 1 Pa, which "
     "makes tau_p negligible, an open bug appears: the parcels pile into a surface crust whose "
-    "unfiltered eps_p is 1.2-1.4 while the filtered eps_p stays <= eps_cp (bed mean 0.72); "
+    "unfiltered eps_p is 1.2-1.5 while the filtered eps_p stays <= eps_cp (bed mean 0.71); "
     "at p_s = 1 Pa and a 2 mm filter dp reaches 1.04 W at 3.4 U_mf, the crust remaining"))
 def test_fluidised_pressure_drop_equals_weight(sweep):
     W = sweep["weight"]

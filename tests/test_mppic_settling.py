@@ -76,8 +76,8 @@ def test_settled_bed_respects_close_packing(settled):
 
 
 def test_settled_bed_is_still(settled):
-    # 1 mm/s: the bound, 1 % of the ~0.1 m/s settling speed (measured: 0.75 mm/s at
-    # dt = 1e-3 s; the velocity a parcel keeps is the one it moved with, fempic.simulation)
+    # 1 mm/s: the bound, 1 % of the ~0.1 m/s settling speed (measured: 0.69 mm/s at
+    # dt = 1e-3 s with the shipped collision damping, 0.75 without; the velocity a parcel keeps is the one it moved with, fempic.simulation)
     assert settled["speed"].mean() < 1e-3
     # no coherent sinking hidden in the speeds: the mean v_y of a still bed is ~0 (measured
     # +0.01 mm/s; before the fix the stored v_y was -5.8 mm/s while the bed did not move)
