@@ -16,6 +16,9 @@ One step, dt, in the order the data flows (paper eqs 1-9):
    bound, so fempic takes the fully implicit form.  For a uniform gas velocity the two sides
    are equal and opposite to round-off; otherwise they differ by the P2 -> parcel -> P1
    interpolation, O(h^2).)
+   Collision damping (eq. 3's right-hand side, fempic.damping; on in the shipped cases)
+   relaxes v* towards the local mass-averaged particle velocity here, with the local mean
+   square fluctuation for the estimated collision time.
    Optional model extension (``walls.mu_w`` > 0, fempic.friction): Coulomb friction against
    the front and back walls of the quasi-2D gap acts on v* here, before the move, with the
    previous step's granular pressure phi, so that a parcel it holds does not move;
