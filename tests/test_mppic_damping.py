@@ -22,8 +22,9 @@ from fempic.simulation import Simulation
 V0, SIGMA = np.array([0.05, -0.10]), 0.02
 
 
-@pytest.fixture(scope="module")
-def sim():
+def _damped_box(seed):
+    """A closed 20 x 38 mm box at eps_p 0.3, relaxation damping with the estimated tau_D, the
+    parcel velocities drawn from N(V0, SIGMA^2) per component."""
     case = load_case("demos/cases/cylinder_small.toml", [
         "obstacle.shape=none", "outlet.model=closed", "outlet.width=0.01",
         "geometry.width=0.02", "geometry.height=0.03", "geometry.feed_height=0.004",
@@ -31,9 +32,14 @@ def sim():
         "particles.per_parcel=500", "particles.eps_init=0.3", "observe.lines_y=[0.01]",
         "damping.model=relaxation"])
     s = Simulation(case, comm=MPI.COMM_WORLD)
-    rng = np.random.default_rng(5)
+    rng = np.random.default_rng(seed)
     s.parcels.v = V0[None, :] + SIGMA * rng.standard_normal(s.parcels.v.shape)
     return s
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return _damped_box(5)
 
 
 def test_local_velocity_statistics_match_the_distribution(sim):
@@ -64,15 +70,7 @@ def test_damping_removes_what_the_collision_time_predicts():
     estimated tau_D at the parcels) times the drag's (1 / (1 + D dt))^2; predicted and measured
     fractional losses agree within 25 % (the interpolated v_bar and u_sqr differ from the exact
     group moments by the ~1/sqrt(30) sampling of the node patches)."""
-    case = load_case("demos/cases/cylinder_small.toml", [
-        "obstacle.shape=none", "outlet.model=closed", "outlet.width=0.01",
-        "geometry.width=0.02", "geometry.height=0.03", "geometry.feed_height=0.004",
-        "geometry.outlet_height=0.004", "mesh.size=0.0025", "mesh.size_obstacle=0.0025",
-        "particles.per_parcel=500", "particles.eps_init=0.3", "observe.lines_y=[0.01]",
-        "damping.model=relaxation"])
-    s = Simulation(case, comm=MPI.COMM_WORLD)
-    rng = np.random.default_rng(6)
-    s.parcels.v = V0[None, :] + SIGMA * rng.standard_normal(s.parcels.v.shape)
+    s = _damped_box(6)
     p = s.parcels
     lam = s.locator.barycentric(p.x, p.cell)
     v_bar, u0 = s._local_velocity_statistics(p.v, lam)
