@@ -74,16 +74,12 @@ def janssen_stress(rho_p, eps_p, g, depth, mu_w, janssen_k=1.0):
     return rho_p * eps_p * g * depth / (2.0 * mu_w * janssen_k)
 
 
-def make_side_wall_friction(case, gdim):
-    """The case's side-wall friction (walls.mu_w, walls.janssen_k), or None when off."""
+def make_side_wall_friction(case):
+    """The case's side-wall friction (walls.mu_w, walls.janssen_k), or None when off.  A 3D
+    case with mu_w > 0 never gets here: fempic.case refuses it at load."""
     coeffs = case.walls.coeffs
     mu_w = coeffs.get("mu_w", 0.0)
-    k = coeffs.get("janssen_k", 1.0)
     if not mu_w:
         return None
-    if gdim != 2:
-        raise ValueError(f"walls.mu_w = {mu_w!r} with geometry.dim = {gdim}: side-wall friction "
-                         "models the quasi-2D gap; allowed: walls.mu_w = 0 in 3D (the front and "
-                         "back walls are in the mesh there)")
-    fr = SideWallFriction(mu_w, case.geometry.depth, k)
+    fr = SideWallFriction(mu_w, case.geometry.depth, coeffs.get("janssen_k", 1.0))
     return fr if fr.active else None

@@ -143,7 +143,7 @@ class Simulation:
         self.packing = make_packing(case.packing.model, self.stress, self.gas.Q,
                                     rho_p=par.density, **self._packing_options())
         self.damping = make_damping(case)
-        self.friction = make_side_wall_friction(case, self.gdim)
+        self.friction = make_side_wall_friction(case)
         # The silo above the inlet is full: parcels pushed up meet material, so for the parcels
         # the inlet is a wall (the gas sees ambient pressure there); they leave only below.
         self.walls = make_walls(case, wall_tags=bnd["particle_walls"],
