@@ -142,8 +142,8 @@ def run_sweep(H, LB, per_parcel, levels, n_level, n_avg):
         rows.append(dict(k=k, U=U, dp=dp, ergun=ergun, tau_b=tau_b, eps_b=eps_b, phi_b=phi_b,
                          ergun_raw=ergun_raw, raw_max=raw_max))
     out = dict(rows=rows, weight=weight, U_mf=U_mf, eps_mean=eps_mean, L=L)
-    print(f"\nfluidisation ({1e3 * LB:g} mm bed): W = {weight:.2f} Pa, L = {L * 1e3:.2f} mm, mean eps_p = "
-          f"{eps_mean:.4f}, analytic U_mf = {U_mf * 1e3:.3f} mm/s")
+    print(f"\nfluidisation ({1e3 * LB:g} mm bed): W = {weight:.2f} Pa, L = {L * 1e3:.2f} mm, "
+          f"mean eps_p = {eps_mean:.4f}, analytic U_mf = {U_mf * 1e3:.3f} mm/s")
     for r in rows:
         print(f"  U = {r['U'] * 1e3:7.3f} mm/s ({r['U'] / U_mf:.2f} U_mf): dp = {r['dp']:7.2f} Pa,"
               f" Ergun(eps field) = {r['ergun']:7.2f}, eps_b = {r['eps_b']:.4f}, "
@@ -199,9 +199,9 @@ def test_deep_fluidised_bed_carries_its_weight_on_the_gas(deep):
 @pytest.mark.xfail(strict=True, reason=(
     "no sharp U_mf: dp saturates below the bed weight W because the Harris-Crighton granular "
     "pressure (Table 3, p_s = 100 Pa) still carries tau_p(eps_b) = 66 Pa = 20 % of W at 2.8 "
-    "U_mf (dp = 256 Pa, W = 336 Pa; dp + tau_p(eps_b) = W holds to 4.3 %); with p_s = 1 Pa, which "
-    "makes tau_p negligible, an open bug appears: the parcels pile into a surface crust whose "
-    "unfiltered eps_p is 1.2-1.5 while the filtered eps_p stays <= eps_cp (bed mean 0.71); "
+    "U_mf (dp = 256 Pa, W = 336 Pa; dp + tau_p(eps_b) = W holds to 4.3 %); with p_s = 1 Pa, "
+    "which makes tau_p negligible, an open bug appears: the parcels pile into a surface crust "
+    "whose unfiltered eps_p is 1.2-1.5 while the filtered eps_p stays <= eps_cp (bed mean 0.71); "
     "at p_s = 1 Pa and a 2 mm filter dp reaches 1.04 W at 3.4 U_mf, the crust remaining"))
 def test_fluidised_pressure_drop_equals_weight(sweep):
     W = sweep["weight"]

@@ -54,7 +54,8 @@ def settled():
     top1 = comm.allreduce(sim.parcels.x[:, 1].max(initial=-np.inf), op=MPI.MAX)
     ycm1 = comm.allreduce(sim.parcels.x[:, 1].sum()) / comm.allreduce(len(sim.parcels))
     out = dict(sim=sim, n0=n0, eps_max=np.array(eps_max), speed=np.array(speed),
-               vy=float(np.mean(vys)), top0=top0, top1=top1, ycm0=ycm0, ycm1=ycm1, eps_cp=case.particles.eps_cp)
+               vy=float(np.mean(vys)), top0=top0, top1=top1, ycm0=ycm0, ycm1=ycm1,
+               eps_cp=case.particles.eps_cp)
     print(f"\nsettling: max eps_p {out['eps_max'].max():.4f} (eps_cp {out['eps_cp']}), "
           f"mean |v_p| over the window {out['speed'].mean() * 1e3:.2f} mm/s "
           f"(last step {out['speed'][-1] * 1e3:.2f}), free surface {top0 * 1e3:.3f} -> "
@@ -77,9 +78,11 @@ def test_settled_bed_respects_close_packing(settled):
 
 def test_settled_bed_is_still(settled):
     # 1 mm/s: the bound, 1 % of the ~0.1 m/s settling speed (measured: 0.69 mm/s at
-    # dt = 1e-3 s with the shipped collision damping, 0.75 without; the velocity a parcel keeps is the one it moved with, fempic.simulation)
+    # dt = 1e-3 s with the shipped collision damping, 0.75 without; the velocity a parcel
+    # keeps is the one it moved with, fempic.simulation)
     assert settled["speed"].mean() < 1e-3
     # no coherent sinking hidden in the speeds: the mean v_y of a still bed is ~0 (measured
-    # +0.01 mm/s; before the fix the stored v_y was -5.8 mm/s while the bed did not move)
+    # +0.01 mm/s without damping; before the fix the stored v_y was -5.8 mm/s while the bed
+    # did not move)
     vy = settled["vy"]
     assert abs(vy) < 0.2e-3
