@@ -8,6 +8,8 @@
     fempic diagnose CASE.toml --measured DATA.csv [--set K=V ...] [--out DIR]
     fempic sweep CASE.toml --param KEY --values V1,V2,... [--measured DATA.csv] [--out DIR]
     fempic sensitivity CASE.toml [--params K1,K2,...] [--rel 0.05] [--out DIR]
+    fempic calibrate CASE.toml (--target M | --measured DATA.csv) [--param outlet.width]
+                     [--x0 V] [--x1 V] [--tol 0.02] [--max-evals 4] [--bounds LO,HI] [--out DIR]
 
 The case is loaded and validated here, before anything runs: a bad case file or `--set`
 prints the CaseError on stderr and exits with status 2.  `mesh` is implemented here; the
@@ -26,7 +28,9 @@ synthesize -> fempic.diagnosis.synthesize_cmd(args) (args.effects: dict name -> 
 args.noise, args.seed, args.output); compare / diagnose -> fempic.diagnosis.compare_cmd /
 diagnose_cmd (args.measured: list of paths, args.piv_offset, args.piv_scale, args.piv_flip_y);
 sweep -> fempic.study.sweep_cmd (args.param, args.values: list, args.measured);
-sensitivity -> fempic.study.sensitivity_cmd (args.params: list of dotted keys, args.rel).
+sensitivity -> fempic.study.sensitivity_cmd (args.params: list of dotted keys, args.rel);
+calibrate -> fempic.calibration.calibrate_cmd (args.target, args.param, args.x0, args.x1,
+args.tol, args.max_evals, args.bounds, args.measured).
 Each returns an exit status (None counts as 0).
 """
 from __future__ import annotations
@@ -151,6 +155,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="values of KEY, comma-separated or a TOML list")
     _add_measured(p, required=False)
 
+    p = sub.add_parser("calibrate", help="root-find the outlet's parameter (outlet.width) so "
+                                         "that m_dot matches a measured mass flux")
+    _add_common(p)
+    p.add_argument("--target", type=float, default=None, metavar="M",
+                   help="measured apparent mass flux, kg/(m^2 s) (or take it from --measured)")
+    p.add_argument("--param", default="outlet.width", metavar="KEY",
+                   help="dotted case key to solve for (default outlet.width; must be > 0)")
+    p.add_argument("--x0", type=float, default=None, metavar="V",
+                   help="first value (default: the case's)")
+    p.add_argument("--x1", type=float, default=None, metavar="V",
+                   help="second value (default: x0 * 1.5 or x0 / 1.5 by the first run's sign)")
+    p.add_argument("--tol", type=float, default=0.02, metavar="REL",
+                   help="relative m_dot tolerance (default 0.02)")
+    p.add_argument("--max-evals", type=int, default=4, metavar="N",
+                   help="at most N runs (default 4)")
+    p.add_argument("--bounds", type=_floats_pair, default=None, metavar="LO,HI",
+                   help="search interval of KEY (default x0/10, 10 x0)")
+    _add_measured(p, required=False)
+
     p = sub.add_parser("sensitivity", help="sensitivities S_v, S_m (eqs 11, 12) at +-REL")
     _add_common(p)
     p.add_argument("--params", type=lambda s: [k.strip() for k in s.split(",") if k.strip()],
@@ -208,6 +231,7 @@ _DISPATCH = {
     "diagnose": ("fempic.diagnosis", "diagnose_cmd"),
     "sweep": ("fempic.study", "sweep_cmd"),
     "sensitivity": ("fempic.study", "sensitivity_cmd"),
+    "calibrate": ("fempic.calibration", "calibrate_cmd"),
 }
 
 

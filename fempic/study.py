@@ -159,14 +159,38 @@ def run_many(jobs: Sequence[tuple[Case, Path]], comm=None, log: Callable[[str], 
         return list(pool.map(one, jobs))
 
 
-def runner(comm=None) -> Callable[[Case, Path], dict]:
+def cached(case: Case, run_dir) -> dict | None:
+    """The run_summary of an earlier run in run_dir of exactly this case (its case.toml is
+    case_to_toml(case) and study_run.json exists), else None."""
+    d = Path(run_dir)
+    try:
+        same = (d / "case.toml").read_text() == case_to_toml(case)
+        return json.loads((d / "study_run.json").read_text()) if same else None
+    except (OSError, ValueError):
+        return None
+
+
+def runner(comm=None, reuse=False) -> Callable[[Case, Path], dict]:
     """run(case, run_dir) -> run_summary: in a worker process when launched serially (so several
-    can run at once from threads), here on all ranks under mpirun."""
+    can run at once from threads), here on all ranks under mpirun.  reuse=True returns an
+    earlier run of the same case in the same directory (`cached`) instead of running it."""
     from mpi4py import MPI
     comm = MPI.COMM_WORLD if comm is None else comm
-    if comm.size > 1:
-        return lambda case, d: run_one(case, Path(d), comm)
-    return lambda case, d: _run_subprocess(case, Path(d))
+
+    def run(case, d):
+        d = Path(d)
+        if reuse:
+            hit = comm.bcast(cached(case, d) if comm.rank == 0 else None, root=0)
+            if hit is not None:
+                return hit
+        if comm.size > 1:
+            r = run_one(case, d, comm)
+            if comm.rank == 0:       # the worker-process path writes these two itself
+                (d / "case.toml").write_text(case_to_toml(case))
+                (d / "study_run.json").write_text(json.dumps(r, allow_nan=True))
+            return r
+        return _run_subprocess(case, d)
+    return run
 
 
 # ----------------------------------------------------------------------------------------------
