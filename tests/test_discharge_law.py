@@ -1,0 +1,90 @@
+"""The discharge law of the paper's model: a frictionless bed drains like a liquid.
+
+Eq. 9's particle stress is an isotropic pressure with no shear strength, so a full bed of the
+paper's model carries its weight as a liquid does: the granular pressure at the bottom is the
+hydrostatic rho_p eps_p g H, and the material leaves an orifice of width W at Torricelli's
+speed sqrt(2 g H).  The mass flow then scales as
+
+    m_dot ~ W^a H^b,   a = 1, b = 1/2            (Torricelli; a liquid through a slot)
+
+whereas a granular material discharges at a rate independent of its fill height, with the
+width to the power 3/2 (Beverloo's law for a slot, a = 3/2, b = 0): wall and internal friction
+screen the weight (Janssen) and the flow is set by a free-fall arch of size ~W.  This test
+measures a and b on the reduced case (no obstacle, the Table 3 model as shipped) from three
+runs: fill heights H_tot = height + feed + outlet sections of 0.07 and 0.17 m at W = 8 mm, and
+W = 8 and 16 mm at H_tot = 0.07 m.
+
+Measured (0.45 s runs, last 0.15 s averaged; docs/paper-comparison.md, "The discharge law"):
+m_dot 260.1, 353.3, 521.8 kg/(m^2 s) at H_tot 0.07, 0.12, 0.22 m (b = 0.57-0.61) and 193.4,
+353.3, 749.2 at W 4, 8, 16 mm (a = 0.98).  Tolerances: a = 1 +- 0.2 and b = 1/2 +- 0.2.
+The model's bed is not an incompressible liquid: its packing at the orifice rises with the head
+(eq. 9 under the hydrostatic load), which may put b above 1/2; +-0.2 covers that and still keeps Beverloo's a = 3/2 and b = 0 (what the rig's
+beads obey) two and a half tolerances away, so the test tells a liquid from a granular solid.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from fempic.case import apply_overrides, load_case
+from fempic.study import run_many
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ROOT / "demos" / "cases" / "cylinder_small.toml"
+MU_W = 0.3       # glass-bead-on-glass friction coefficient of the right order (0.2-0.4)
+
+
+@pytest.fixture(scope="module")
+def discharge(tmp_path_factory):
+    out = tmp_path_factory.mktemp("discharge")
+    # quasi-steady from 0.05-0.19 s without friction, 0.17-0.29 s with it (0.45 s runs)
+    base = load_case(SMALL, ["obstacle.shape=none", "geometry.height=0.05", "time.end=0.4",
+                             "time.sample_window=0.1", "observe.lines_y=[0.03]"])
+    runs = {"base": {}, "tall": {"geometry.height": 0.15}, "wide": {"outlet.width": 0.016},
+            "base_mu": {"walls.mu_w": MU_W}, "tall_mu": {"walls.mu_w": MU_W,
+                                                        "geometry.height": 0.15}}
+    cases = {k: apply_overrides(base, v) for k, v in runs.items()}
+    res = run_many([(c, out / k) for k, c in cases.items()], log=lambda s: None)
+    return {k: (cases[k], r) for k, r in zip(cases, res)}
+
+
+def _h_tot(case):
+    g = case.geometry
+    return g.height + g.feed_height + g.outlet_height
+
+
+def test_frictionless_bed_drains_like_a_liquid(discharge):
+    (c0, r0), (ct, rt), (cw, rw) = (discharge[k] for k in ("base", "tall", "wide"))
+    for r in (r0, rt, rw):
+        assert r["lost_kg"] == 0 and r["quasi_steady"], r
+    b = math.log(rt["m_dot"] / r0["m_dot"]) / math.log(_h_tot(ct) / _h_tot(c0))
+    a = math.log(rw["m_dot"] / r0["m_dot"]) / math.log(cw.outlet.width / c0.outlet.width)
+    print(f"\ndischarge law: m_dot {r0['m_dot']:.1f} (H_tot {_h_tot(c0):.2f} m, W 8 mm), "
+          f"{rt['m_dot']:.1f} (H_tot {_h_tot(ct):.2f} m), {rw['m_dot']:.1f} (W 16 mm, H_tot "
+          f"{_h_tot(cw):.2f} m): "
+          f"m_dot ~ W^{a:.3f} H^{b:.3f} (Torricelli W^1 H^0.5; Beverloo W^1.5 H^0)")
+    assert b == pytest.approx(0.5, abs=0.2)
+    assert a == pytest.approx(1.0, abs=0.2)
+
+
+def test_side_wall_friction_makes_the_discharge_granular(discharge):
+    """With Coulomb friction on the front and back walls (walls.mu_w, fempic.friction) the
+    wall carries the weight (Janssen): the vertical stress saturates over the Janssen length
+    lambda = D / (2 mu_w K) = 25 mm (D = 15 mm, K = 1), and the discharge no longer grows with
+    the fill height.  Janssen's sigma = sigma_inf (1 - exp(-H / lambda)) as the head of
+    Torricelli's law gives b = 0.03 between H_tot = 0.07 and 0.17 m; measured 0.105 (0.07 ->
+    0.22 m: 151.4, 163.9, 170.8 kg/(m^2 s)).  Tolerance b = 0 +- 0.2, disjoint from the
+    frictionless bed's 1/2 +- 0.2: friction must turn the liquid-like discharge granular."""
+    (c0, r0), (ct, rt) = discharge["base_mu"], discharge["tall_mu"]
+    (_, f0) = discharge["base"]
+    for r in (r0, rt):
+        assert r["lost_kg"] == 0 and r["quasi_steady"], r
+    b = math.log(rt["m_dot"] / r0["m_dot"]) / math.log(_h_tot(ct) / _h_tot(c0))
+    lam = c0.geometry.depth / (2 * MU_W * c0.walls.coeffs.get("janssen_k", 1.0))
+    print(f"\nwith mu_w = {MU_W}: m_dot {r0['m_dot']:.1f} (H_tot {_h_tot(c0):.2f} m), "
+          f"{rt['m_dot']:.1f} (H_tot {_h_tot(ct):.2f} m): b = {b:.3f}; Janssen length "
+          f"{lam * 1e3:.0f} mm; frictionless {f0['m_dot']:.1f}")
+    assert b == pytest.approx(0.0, abs=0.2)
+    assert r0["m_dot"] < 0.7 * f0["m_dot"]       # the walls hold part of the weight back
