@@ -165,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--x0", type=float, default=None, metavar="V",
                    help="first value (default: the case's)")
     p.add_argument("--x1", type=float, default=None, metavar="V",
-                   help="second value (default: x0 * 1.5 or x0 / 1.5 by the first run's sign)")
+                   help="second value (default: x0 * target / m_dot(x0), i.e. m_dot ~ KEY)")
     p.add_argument("--tol", type=float, default=0.02, metavar="REL",
                    help="relative m_dot tolerance (default 0.02)")
     p.add_argument("--max-evals", type=int, default=4, metavar="N",

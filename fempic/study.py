@@ -417,13 +417,15 @@ def plot_sensitivity(entries: Sequence[Mapping], noise: Mapping, path):
 # ----------------------------------------------------------------------------------------------
 
 def secant_log(f: Callable[[float], float], x0: float, x1: float | None, tol: float,
-               max_evals: int, lo: float, hi: float, step: float = 3.0) -> dict:
-    """Find x in [lo, hi] with |f(x)| <= tol by a secant on log x (regula falsi once bracketed).
+               max_evals: int, lo: float, hi: float, step: float = 3.0,
+               second: Callable[[float, float], float] | None = None) -> dict:
+    """Find x in [lo, hi] with |f(x)| <= tol by a secant on log x through the two best points,
+    kept inside the bracket once there is one (bisection when it would leave it).
 
     f is expensive (one simulation per call) and noisy, so the number of calls is bounded by
     max_evals; returns {x, f, converged, evals: [(x, f(x)), ...]} with the best x found.
-    x1 = None: the second point is x0 * step if f(x0) < 0, else x0 / step (f assumed increasing,
-    as m_dot(p_s) is in the paper).
+    x1 = None: the second point is second(x0, f(x0)) if given, else x0 * step if f(x0) < 0,
+    else x0 / step (f assumed increasing, as m_dot(p_s) is in the paper).
     """
     if x1 is None:
         x1 = x0
@@ -436,26 +438,32 @@ def secant_log(f: Callable[[float], float], x0: float, x1: float | None, tol: fl
         evals.append((float(x), v))
         return v
 
-    a, fa = math.log(x0), call(x0)
+    fa = call(x0)
     if abs(fa) <= tol or max_evals <= 1:
         return _best(evals, tol)
     if x1 == x0:
-        x1 = min(max(x0 * step if fa < 0 else x0 / step, lo), hi)
+        guess = second(x0, fa) if second is not None else (x0 * step if fa < 0 else x0 / step)
+        x1 = min(max(guess, lo), hi)
     b, fb = math.log(x1), call(x1)
     while len(evals) < max_evals and abs(fb) > tol:
-        neg = [(math.log(x), v) for x, v in evals if v < 0]
-        pos = [(math.log(x), v) for x, v in evals if v > 0]
-        if neg and pos:                        # bracketed: false position between the closest
-            (u, fu), (w, fw) = max(neg, key=lambda e: e[1]), min(pos, key=lambda e: e[1])
+        pts = sorted(((math.log(x), v) for x, v in evals), key=lambda e: abs(e[1]))
+        (u, fu), (w, fw) = pts[0], pts[1]      # the secant through the two best points ...
+        if fu != fw:
             c = u - fu * (w - u) / (fw - fu)
-        elif fb != fa:
-            c = b - fb * (b - a) / (fb - fa)
         else:
             c = b + (math.log(hi) - b if fb < 0 else math.log(lo) - b) / 2
+        neg = [e for e in pts if e[1] < 0]
+        pos = [e for e in pts if e[1] > 0]
+        if neg and pos:                        # ... kept inside the bracket (else bisect it),
+            # so false position cannot stall on a far end point
+            u = max(neg, key=lambda e: e[1])[0]
+            w = min(pos, key=lambda e: e[1])[0]
+            if not min(u, w) < c < max(u, w):
+                c = 0.5 * (u + w)
         c = min(max(c, math.log(lo)), math.log(hi))
         if any(abs(c - math.log(x)) < 1e-6 for x, _ in evals):
             break                              # clamped to a bound already tried: give up
-        a, fa, b = b, fb, c
+        b = c
         fb = call(math.exp(c))
     return _best(evals, tol)
 

@@ -147,8 +147,12 @@ def eps_cp_pair(tmp_path_factory):
     "with the shipped collision damping, no separation zone either: the flow is symmetric "
     "(peaks 0.349 / 0.353 m/s), k = 1.22 > 1, but the cap above and the wake below move at "
     "0.12-0.15 m/s, 40-50 % of v_far = 0.29 m/s, not below 5 %; without damping the flow is "
-    "lopsided; side-wall friction (walls.mu_w 0.1-0.4) gives funnel flow, no cap.  The paper "
-    "sees all three zones for every obstacle; see docs/paper-comparison.md"))
+    "lopsided; side-wall friction (walls.mu_w 0.1, 0.3, with damping) keeps the cap at ~50 % "
+    "of v_far.  At full scale with the orifice calibrated to the rig's 261 kg/(m^2 s) the 20 mm "
+    "cylinder has neither zone either (k 1.11).  Eq. 9 is a pressure without shear strength: "
+    "the model's bed drains like a liquid (tests/test_discharge_law.py), and a liquid parts at "
+    "a stagnation point instead of resting on the obstacle.  The paper sees all three zones for "
+    "every obstacle; see docs/paper-comparison.md"))
 def test_three_zones_around_the_cylinder(eps_cp_pair):
     row, s = eps_cp_pair[0.60]
     z = s["zones"]
