@@ -17,7 +17,7 @@ Run from the repository root:
     python demos/cylinder.py                     # reduced case (cylinder_small.toml), ~3 min
     mpirun -n 2 python demos/cylinder.py         # the same on two processes, ~2 min
     python demos/cylinder.py --full              # the paper's 160 x 400 mm rig, 20 mm cylinder:
-                                                 # ~14k cells, 6 s simulated, several hours
+                                                 # 16k cells, 6 s simulated, ~3 h (0.8 s: 21 min)
     python demos/cylinder.py --end 0.2 --out /tmp/cyl --set stress.p_s=30   # any override
 `make demo` runs the default.  Outputs in results/cylinder/ (or --out).
 """
@@ -33,7 +33,8 @@ Run from the repository root:
 # The default here is the reduced case `demos/cases/cylinder_small.toml`: the same beads, air
 # and Table 3 parameters (p_s = 100 Pa, beta = 3, eps_cp = 0.60, r_n = 0.90, r_t = 0.99) in a
 # 40 mm x 100 mm channel with a 5 mm cylinder (the rig's 1:4 scale in width and obstacle), for
-# 0.8 s.  `--full` runs `demos/cases/cylinder.toml`, the paper's geometry.
+# 0.8 s.  `--full` runs `demos/cases/cylinder.toml`, the paper's geometry, with the orifice
+# calibrated to case 1's measured 261 kg/(m^2 s) (11.3 mm, found by `fempic calibrate`).
 
 # +
 from mpi4py import MPI

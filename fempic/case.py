@@ -288,7 +288,7 @@ class Obstacle:
 class Outlet(_Family):
     """The L-valve's stand-in: a slot orifice in the discharge section's flat bottom."""
     model: str = _spec("orifice", doc="orifice")
-    width: float = _spec(0.030, unit="m", lo=0, lo_open=True,
+    width: float = _spec(0.0113, unit="m", lo=0, lo_open=True,
                          doc="orifice width (the control parameter; m_dot is a result)")
     coeffs: dict = _spec(default_factory=dict, doc="further coefficients of the model")
 

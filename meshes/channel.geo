@@ -22,7 +22,7 @@ DefineConstant[
   D     = {0.015,   Name "Parameters/D"},      // depth, the quasi-2D gap (z, 3D only), m
   Hf    = {0.040,   Name "Parameters/Hf"},     // feed section height above y = H, m
   Ho    = {0.040,   Name "Parameters/Ho"},     // discharge section height below y = 0, m
-  Wo    = {0.030,   Name "Parameters/Wo"},     // orifice width, m
+  Wo    = {0.0113,  Name "Parameters/Wo"},     // orifice width, m (case 1, calibrated)
   shape = {1,       Name "Parameters/shape"},  // obstacle: 0 none, 1 cylinder, 2 plate, 3 cube
   L     = {0.020,   Name "Parameters/L"},      // obstacle size: diameter / plate width / side, m
   Yc    = {0.200,   Name "Parameters/Yc"},     // obstacle centre height, m
