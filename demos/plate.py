@@ -42,7 +42,10 @@ args, _ = parser.parse_known_args()
 case = demo_case(args,
                  reduced=["obstacle.shape=plate", "obstacle.size=0.00475",
                           "obstacle.thickness=0.001"],
-                 full=["obstacle.shape=plate", "obstacle.size=0.019", "obstacle.thickness=0.004"])
+                 # --full: the orifice calibrated to case 4's measured 273 kg/(m^2 s)
+                 # (`fempic calibrate ... --target 273`: 11.80 mm -> 272.9)
+                 full=["obstacle.shape=plate", "obstacle.size=0.019", "obstacle.thickness=0.004",
+                       "outlet.width=0.0118"])
 comm = MPI.COMM_WORLD
 if comm.rank == 0:
     o = case.obstacle
@@ -69,5 +72,5 @@ if comm.rank == 0:
     print(f"paper, case 4 ({name}): m_dot measured {measured}, Barracuda {simulated} kg/(m^2 s); "
           f"long exposure at {PAPER['fig5']['plate'][0]} kg/(m^2 s): stagnant cap, slip-shear, "
           "separation")
-    print("(the orifice is not recalibrated to the plate: compare the zones and k, and m_dot "
-          "with demos/cylinder.py at the same orifice)")
+    print("(--full: the orifice is calibrated to case 4's 273; the reduced case keeps the "
+          "cylinder's orifice: compare its zones, k and m_dot with demos/cylinder.py)")
