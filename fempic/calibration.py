@@ -1,4 +1,5 @@
-"""Calibration: set the outlet's control parameter so that the simulated m_dot matches a measured one.
+"""Calibration: set the outlet's control parameter so that the simulated m_dot matches a measured
+one.
 
 This is what a CPFD user does first, and what the paper (Table 2, Table 4) warns is not enough:
 the rig's L-valve aeration was "matched to the experiment" so that the simulated apparent mass
@@ -11,8 +12,9 @@ for x, each evaluation one simulation.  m_dot(x) is expensive and carries the ru
 error (summary.json's mass_flux_err), so the root-find is `fempic.study.secant_log`: a secant on
 log x (m_dot of a slot orifice grows like a power of its width: W^1 in fempic, whose frictionless
 bed drains like a liquid, tests/test_discharge_law.py; Beverloo's (W - k d)^(3/2) for real
-beads; so the secant on log x is nearly Newton's), the second point from m_dot ~ W, false
-position once bracketed, at most `max_evals` runs, stopping at |m_dot / m_target - 1| <= tol.
+beads; so the secant on log x is nearly Newton's), the second point from m_dot ~ W, kept inside
+the bracket once there is one, at most `max_evals` runs, stopping at |m_dot / m_target - 1| <=
+tol.
 
 Runs already in the output directory are reused when their case file is the same (so a
 calibration that was interrupted, or one extended with more evaluations, does not repeat
@@ -41,7 +43,8 @@ def calibrate(case: Case, target: float, param: str = "outlet.width", x0: float 
 
     x0 defaults to the case's value of `param`; x1 (optional) is the second point, otherwise
     x0 (m_dot_target / m_dot(x0)), the proportional guess (fempic's orifice discharges like a
-    liquid, m_dot ~ W, tests/test_discharge_law.py), kept within a factor 3 of x0.  bounds (lo, hi) default to (x0 / 10, x0 * 10).
+    liquid, m_dot ~ W, tests/test_discharge_law.py), kept within a factor 3 of x0.  bounds
+    (lo, hi) default to (x0 / 10, x0 * 10).
     run(case, run_dir) -> fempic.study.run_summary dict defaults to fempic.study.runner(comm,
     reuse=True).  Returns {param, target, tol, x, m_dot, converged, evals: [{x, m_dot, ...}]}.
     """
@@ -74,6 +77,7 @@ def calibrate(case: Case, target: float, param: str = "outlet.width", x0: float 
 
     log(f"calibrating {param} to m_dot = {target:g} kg/(m^2 s) within {tol:.0%} "
         f"(at most {max_evals} runs, from {x0:g})")
+
     def proportional(x, rel):                      # m_dot(x) = target (1 + rel), m_dot ~ x
         return x * (min(max(1.0 / (1.0 + rel), 1.0 / 3.0), 3.0) if rel > -1.0 else 3.0)
 

@@ -17,10 +17,12 @@ W = 8 and 16 mm at H_tot = 0.07 m.
 Measured here (0.4 s runs, last 0.1 s averaged): m_dot 260.6, 444.7 kg/(m^2 s) at H_tot 0.07,
 0.17 m (b = 0.60) and 564.8 at W = 16 mm (a = 1.12); the longer sweeps of
 docs/paper-comparison.md ("The discharge law"): 260.1, 353.3, 521.8 at H_tot 0.07, 0.12, 0.22 m
-(b = 0.57-0.61) and 193.4, 353.3, 749.2 at W 4, 8, 16 mm and H_tot 0.12 m (a = 0.98).  Tolerances: a = 1 +- 0.2 and b = 1/2 +- 0.2.
-The model's bed is not an incompressible liquid: its packing at the orifice rises with the head
-(eq. 9 under the hydrostatic load), which may put b above 1/2; +-0.2 covers that and still keeps Beverloo's a = 3/2 and b = 0 (what the rig's
-beads obey) two and a half tolerances away, so the test tells a liquid from a granular solid.
+(b = 0.57-0.61) and 193.4, 353.3, 749.2 at W 4, 8, 16 mm and H_tot 0.12 m (a = 0.98).
+Tolerances: a = 1 +- 0.2 and b = 1/2 +- 0.2.  The model's bed is not an incompressible liquid:
+its packing at the orifice rises with the head (eq. 9 under the hydrostatic load), which may
+put b above 1/2; +-0.2 covers that and still keeps Beverloo's a = 3/2 and b = 0 (what the
+rig's beads obey) two and a half tolerances away, so the test tells a liquid from a granular
+solid.
 """
 from __future__ import annotations
 
@@ -76,8 +78,9 @@ def test_side_wall_friction_makes_the_discharge_granular(discharge):
     lambda = D / (2 mu_w K) = 25 mm (D = 15 mm, K = 1), and the discharge no longer grows with
     the fill height.  Janssen's sigma = sigma_inf (1 - exp(-H / lambda)) as the head of
     Torricelli's law gives b = 0.03 between H_tot = 0.07 and 0.17 m; measured 0.105 (0.07 ->
-    0.22 m: 151.4, 163.9, 170.8 kg/(m^2 s); here 151.5 -> 167.5 at 0.07 -> 0.17 m, b = 0.113).  Tolerance b = 0 +- 0.2, disjoint from the
-    frictionless bed's 1/2 +- 0.2: friction must turn the liquid-like discharge granular."""
+    0.22 m: 151.4, 163.9, 170.8 kg/(m^2 s)) and here 0.113 (151.5 -> 167.5 at 0.07 -> 0.17 m).
+    Tolerance b = 0 +- 0.2, disjoint from the frictionless bed's 1/2 +- 0.2: friction must turn
+    the liquid-like discharge granular."""
     (c0, r0), (ct, rt) = discharge["base_mu"], discharge["tall_mu"]
     (_, f0) = discharge["base"]
     for r in (r0, rt):
