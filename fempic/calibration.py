@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Callable
 
 from fempic.case import Case, CaseError, apply_overrides, get_value
-from fempic.study import _label, runner, secant_log, write_csv
+from fempic.study import _label, _measured_m_dot, runner, secant_log, write_csv
 
 __all__ = ["calibrate", "calibrate_cmd", "plot_calibration"]
 
@@ -121,7 +121,6 @@ def calibrate_cmd(args) -> int:
     comm = MPI.COMM_WORLD
     target = args.target
     if target is None:
-        from fempic.study import _measured_m_dot
         target = _measured_m_dot(args)
         if target is None:
             raise CaseError("calibrate: give --target M, or --measured DATA.csv whose header "

@@ -92,21 +92,24 @@ def run_summary(summary: Mapping[str, Any], profile=None, run_dir=None) -> dict:
 
 
 def run_one(case: Case, run_dir, comm=None, progress=False) -> dict:
-    """Run `case` in this process (fempic.run.run_case, no XDMF fields) -> run_summary(...)."""
+    """Run `case` in this process (fempic.run.run_case, no XDMF fields) -> run_summary(...);
+    the run directory keeps the record `cached` reads: case.toml and study_run.json."""
     from mpi4py import MPI
     from fempic.run import run_case
     comm = MPI.COMM_WORLD if comm is None else comm
     summary = run_case(case, run_dir, comm=comm, progress=progress, write_fields=False)
-    profile = read_profile(run_dir, _mid_line(case)) if comm.rank == 0 else None
-    return comm.bcast(run_summary(summary, profile, run_dir) if comm.rank == 0 else None, root=0)
+    out = None
+    if comm.rank == 0:
+        out = run_summary(summary, read_profile(run_dir, _mid_line(case)), run_dir)
+        Path(run_dir, "case.toml").write_text(case_to_toml(case))
+        Path(run_dir, "study_run.json").write_text(json.dumps(out, allow_nan=True))
+    return comm.bcast(out, root=0)
 
 
 def _run_file(toml_path, run_dir):
     """Worker-process entry: run the case file `toml_path` into run_dir (MPI singleton)."""
     from fempic.case import load_case
-    case = load_case(toml_path)
-    out = run_one(case, run_dir)
-    Path(run_dir, "study_run.json").write_text(json.dumps(out, allow_nan=True))
+    run_one(load_case(toml_path), run_dir)
 
 
 def _run_subprocess(case: Case, run_dir: Path) -> dict:
@@ -183,13 +186,7 @@ def runner(comm=None, reuse=False) -> Callable[[Case, Path], dict]:
             hit = comm.bcast(cached(case, d) if comm.rank == 0 else None, root=0)
             if hit is not None:
                 return hit
-        if comm.size > 1:
-            r = run_one(case, d, comm)
-            if comm.rank == 0:       # the worker-process path writes these two itself
-                (d / "case.toml").write_text(case_to_toml(case))
-                (d / "study_run.json").write_text(json.dumps(r, allow_nan=True))
-            return r
-        return _run_subprocess(case, d)
+        return run_one(case, d, comm) if comm.size > 1 else _run_subprocess(case, d)
     return run
 
 
