@@ -119,6 +119,7 @@ class CoeffSpec:
     hi_open: bool = False
     unit: str = ""
     doc: str = ""
+    choices: tuple | None = None
 
     def check(self, key: str, value: Any) -> Any:
         """Validate ``value`` for the dotted ``key``; return it converted (int -> float)."""
@@ -133,6 +134,9 @@ class CoeffSpec:
         elif self.kind == "str":
             if not isinstance(value, str):
                 raise CaseError(f"{key} = {_fmt(value)}: must be a string")
+            if self.choices is not None and value not in self.choices:
+                raise CaseError(f"{key} = {_fmt(value)}: must be one of "
+                                f"{', '.join(self.choices)}")
         elif self.kind == "bool":
             if not isinstance(value, bool):
                 raise CaseError(f"{key} = {_fmt(value)}: must be true or false")
@@ -174,6 +178,22 @@ MODEL_COEFFS: dict[str, dict[str, dict[str, CoeffSpec]]] = {
         },
     },
     "projection": {"filtered": {}, "lumped": {}},
+    "frictional": {
+        "none": {},
+        "schaeffer": {
+            "angle_deg": CoeffSpec(default=25.0, lo=0.0, hi=90.0, lo_open=True, hi_open=True,
+                                   unit="degree",
+                                   doc="angle of internal friction phi_f of the beads "
+                                       "(Coulomb yield sin(phi_f) tau_p; fempic.frictional)"),
+            "gamma_0": CoeffSpec(default=0.1, lo=0.0, lo_open=True, unit="1/s",
+                                 doc="regularisation strain rate: below yield the bed creeps "
+                                     "at strain rates < gamma_0"),
+            "no_slip": CoeffSpec(kind="str", default="obstacle",
+                                 choices=("obstacle", "walls", "obstacle+walls", "none"),
+                                 doc="rough boundaries (u = 0 for the frictional solve): "
+                                     "obstacle | walls | obstacle+walls | none"),
+        },
+    },
 }
 
 
@@ -197,7 +217,7 @@ _PLUGINS_TRIED: set[str] = set()
 _FAMILY_MODULES = {"outlet": ("fempic.outlet",), "drag": ("fempic.drag",),
                    "stress": ("fempic.stress",), "packing": ("fempic.packing", "fempic.stress"),
                    "damping": ("fempic.damping",), "walls": ("fempic.walls",),
-                   "projection": ("fempic.projection",)}
+                   "projection": ("fempic.projection",), "frictional": ("fempic.frictional",)}
 
 
 def _discover(section: str, module) -> None:
@@ -369,6 +389,15 @@ class Projection(_Family):
 
 
 @dataclass(frozen=True)
+class Frictional(_Family):
+    """Frictional (Coulomb) shear stress of the dense bed: a model extension (not in the
+    paper's eqs 1-9; fempic.frictional)."""
+    model: str = _spec("none", doc="none | schaeffer (eq S1: mu_f = sin(phi_f) tau_p / "
+                                   "sqrt(4 I_2D + gamma_0^2))")
+    coeffs: dict = _spec(default_factory=dict, doc="further coefficients of the model")
+
+
+@dataclass(frozen=True)
 class Time:
     dt: float = _spec(5.0e-4, unit="s", lo=0, lo_open=True, doc="time step, < end")
     end: float = _spec(6.0, unit="s", lo=0, lo_open=True, doc="simulated time")
@@ -394,7 +423,7 @@ class Output:
     every: float = _spec(0.1, unit="s", lo=0, lo_open=True, doc="time between field snapshots")
 
 
-SOLVER_BLOCKS = ("momentum", "pressure", "correction", "packing", "filter")
+SOLVER_BLOCKS = ("momentum", "pressure", "correction", "packing", "filter", "frictional")
 
 
 @dataclass(frozen=True)
@@ -405,6 +434,7 @@ class Solver:
     correction: dict = _spec(default_factory=dict, doc="velocity-correction solve")
     packing: dict = _spec(default_factory=dict, doc="implicit packing solve")
     filter: dict = _spec(default_factory=dict, doc="projection (Helmholtz filter) solve")
+    frictional: dict = _spec(default_factory=dict, doc="frictional-stress solve")
 
 
 @dataclass(frozen=True)
@@ -422,6 +452,7 @@ class Case:
     damping: Damping = field(default_factory=Damping)
     walls: Walls = field(default_factory=Walls)
     projection: Projection = field(default_factory=Projection)
+    frictional: Frictional = field(default_factory=Frictional)
     time: Time = field(default_factory=Time)
     observe: Observe = field(default_factory=Observe)
     output: Output = field(default_factory=Output)

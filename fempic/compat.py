@@ -130,6 +130,11 @@ def assemble_vector(L, b=None):
     return b
 
 
+def set_bc(b, bcs):
+    """Set the Dirichlet values of bcs in the assembled vector b."""
+    dolfinx.fem.petsc.set_bc(b, bcs)
+
+
 def apply_lifting(b, a, bcs):
     dolfinx.fem.petsc.apply_lifting(b, [a], [bcs])
     ghost_update_add(b)

@@ -10,7 +10,9 @@ fempic.run.run_case and read fempic.measured files.
 Effect names (interfaces.md): parameter mis-sets use the case key's last part and the true
 value, `eps_cp=0.62`, `p_s=8`, `beta=4`, `r_n=0.5`, `r_t=0.5`, `diameter=9e-5`.  Physics
 extensions switch a term of the solver on with its parameter: `side_wall_friction=MU_W`
-(walls.mu_w, fempic.friction).
+(walls.mu_w, fempic.friction) and `frictional_stress=PHI_F` (the Coulomb shear stress of the
+bed with internal friction angle PHI_F in degrees: frictional.model = "schaeffer",
+frictional.angle_deg, fempic.frictional).
 """
 from __future__ import annotations
 
@@ -25,17 +27,25 @@ from fempic.measured import load_measured, write_measured
 PARAMETER_EFFECTS = {"eps_cp": "particles.eps_cp", "p_s": "stress.p_s", "beta": "stress.beta",
                      "r_n": "walls.r_n", "r_t": "walls.r_t", "diameter": "particles.diameter"}
 #: physics extensions: name -> the case key of its parameter (the term is off at 0)
-PHYSICS_EFFECTS = {"side_wall_friction": "walls.mu_w"}
+PHYSICS_EFFECTS = {"side_wall_friction": "walls.mu_w",
+                   "frictional_stress": "frictional.angle_deg"}
+#: what switches a physics extension on, besides its parameter (a model selection)
+_SWITCH_ON = {"frictional_stress": {"frictional.model": "schaeffer"}}
 EFFECTS = {**PARAMETER_EFFECTS, **PHYSICS_EFFECTS}
 
 
 def apply_effects(case, effects):
-    """The case with each named effect set to its true value (CaseError for unknown names)."""
+    """The case with each named effect set to its true value (CaseError for unknown names);
+    a physics extension at 0 stays off."""
     over = {}
     for name, value in effects.items():
         if name not in EFFECTS:
             raise CaseError(f"--effect {name}={value!r}: unknown effect; "
                             f"allowed: {', '.join(EFFECTS)}")
+        if name in _SWITCH_ON:
+            if value == 0:
+                continue
+            over.update(_SWITCH_ON[name])
         over[EFFECTS[name]] = value
     return apply_overrides(case, over) if over else case
 

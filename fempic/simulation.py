@@ -22,6 +22,9 @@ One step, dt, in the order the data flows (paper eqs 1-9):
    Optional model extension (``walls.mu_w`` > 0, fempic.friction): Coulomb friction against
    the front and back walls of the quasi-2D gap acts on v* here, before the move, with the
    previous step's granular pressure phi, so that a parcel it holds does not move;
+   Optional model extension (``frictional.model = "schaeffer"``, fempic.frictional): the
+   Coulomb shear stress of the dense bed, sin(phi_f) phi at yield, one implicit vector solve
+   on P1 for the mass-averaged particle velocity; its FLIP increment acts on v* here;
 4. **move and walls**: x* = x + dt v*, reflections with r_n, r_t, exits counted, migration;
 5. **feed**: the silo tops up the feed band, with no more parcels than have left;
 6. **packing** (eq 9's gradient, implicit): the predicted, filtered eps* is projected, the
@@ -54,6 +57,7 @@ from fempic.damping import make_damping
 from fempic.drag import make_drag
 from fempic.feed import SiloFeed
 from fempic.friction import make_side_wall_friction
+from fempic.frictional import make_frictional
 from fempic.gas import GasSolver
 from fempic.geometry import TAGS, create_domain
 from fempic.interpolation import Interpolator
@@ -144,6 +148,8 @@ class Simulation:
                                     rho_p=par.density, **self._packing_options())
         self.damping = make_damping(case)
         self.friction = make_side_wall_friction(case)
+        self.frictional = make_frictional(case, self.proj, self.domain.facet_tags, TAGS,
+                                          self.interp)
         # The silo above the inlet is full: parcels pushed up meet material, so for the parcels
         # the inlet is a wall (the gas sees ambient pressure there); they leave only below.
         self.walls = make_walls(case, wall_tags=bnd["particle_walls"],
@@ -291,6 +297,9 @@ class Simulation:
         if self.damping.active:
             v_bar, u_sqr = self._local_velocity_statistics(v_star, lam)
             v_star = self.damping.apply(v_star, v_bar, dt, eps_p=eps_p, u_sqr=u_sqr)
+        if self.frictional is not None:
+            phi = (self.stress.tau(self.eps_p.x.array) if self.phi is None else self.phi)
+            v_star = self.frictional.apply(v_star, p, lam, p.mass() * (1.0 + D * dt), phi, dt)
         if self.friction is not None:
             tau_p = (self.stress.tau(eps_p) if self.phi is None
                      else self.interp.value(self.phi, p.cell, lam))

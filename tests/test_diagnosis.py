@@ -55,6 +55,12 @@ def test_effects_map_to_case_keys_and_unknown_ones_are_refused():
     assert c2.particles.eps_cp == 0.62 and c2.stress.p_s == 8.0
     c3 = diagnosis.apply_effects(case, {"side_wall_friction": 0.3})
     assert c3.walls.coeffs["mu_w"] == 0.3 and case.walls.coeffs["mu_w"] == 0.0
+    c4 = diagnosis.apply_effects(case, {"frictional_stress": 30.0})
+    assert c4.frictional.model == "schaeffer" and c4.frictional.coeffs["angle_deg"] == 30.0
+    assert case.frictional.model == "none"
+    assert diagnosis.apply_effects(case, {"frictional_stress": 0}).frictional.model == "none"
+    with pytest.raises(CaseError, match="frictional.angle_deg"):
+        diagnosis.apply_effects(case, {"frictional_stress": 120.0})
     with pytest.raises(CaseError, match="wall_friction_typo"):
         diagnosis.apply_effects(case, {"wall_friction_typo": 0.3})
     with pytest.raises(CaseError, match="walls.mu_w"):               # range-checked as the key

@@ -32,11 +32,13 @@ References:
    uniform, the Table 3 stress lets it compress from ~0.45 at the top to 0.53 at the
    bottom, and eps_p^2 / eps_g^3 is convex).
 3. above U_mf the bed is fluidised: dp = W (issue 3, item 11), and the U where dp reaches W
-   is the analytic U_mf (fempic.drag.minimum_fluidisation_velocity at the bed's mean eps_p)
-   within 10 %.  In the 25 mm bed Table 3's granular pressure keeps ~20 % of W on the
-   distributor at 2.8 U_mf (xfail below).  A 100 mm bed (W = 1324 Pa) aerated at 1.5 and
-   3.6 U_mf: tau_b falls to 56 Pa (4.3 % of W) and dp = 1270 Pa = 0.959 W, dp + tau_b =
-   1.002 W: dp = W within 5 % (test_deep_fluidised_bed_carries_its_weight_on_the_gas).
+   is the analytic U_mf within 10 %.  In the 25 mm bed Table 3's granular pressure keeps ~20 %
+   of W on the distributor at 2.8 U_mf: that is the model's own eq. 9 at the expanded bed's
+   eps_b (reference 1 holds), not a defect, so the weight checks use a bed four times as deep.
+   A 100 mm bed (W = 1324 Pa), settled 0.2 s, aerated at 0.65 and 3.6 U_mf: tau_b falls to
+   58 Pa (4.4 % of W) and dp = 1264-1271 Pa = 0.955-0.959 W, dp + tau_b = 1.00 W: dp = W
+   within 5 % (test_deep_fluidised_bed_carries_its_weight_on_the_gas); the fixed-bed point
+   and the plateau give the code's U_mf (test_code_umf_matches_the_analytic_one).
    (All with the shipped collision damping; without it: 0.969 W and 1.011 W.)
 """
 import math
@@ -58,7 +60,8 @@ SHALLOW = dict(H=0.05, LB=0.025, per_parcel=2000, levels=(0.5, 0.8, 1.5, 2.5), n
 # A bed four times as deep (W = 1324 Pa): the granular pressure a fluidised bed still puts on
 # the distributor, tau_p(eps_b) ~ 65-70 Pa at ~3 U_mf with Table 3's stress whatever the bed
 # depth, is then ~5 % of W instead of ~19 %.  Coarser parcels keep the count at ~4400.
-DEEP = dict(H=0.17, LB=0.1, per_parcel=6000, levels=(1.5, 3.0), n_level=400, n_avg=150)
+DEEP = dict(H=0.17, LB=0.1, per_parcel=6000, levels=(0.65, 3.0), n_level=400, n_avg=150,
+            n_settle=400)
 
 
 def _overrides(H, per_parcel):
@@ -84,7 +87,7 @@ def _inflow(U):
     return f
 
 
-def run_sweep(H, LB, per_parcel, levels, n_level, n_avg):
+def run_sweep(H, LB, per_parcel, levels, n_level, n_avg, n_settle=200):
     """Lay a bed LB high, settle it 0.1 s without gas, then aerate it at each level (units of
     the analytic U_mf) for n_level steps, averaging the last n_avg."""
     comm = MPI.COMM_WORLD
@@ -102,7 +105,7 @@ def run_sweep(H, LB, per_parcel, levels, n_level, n_avg):
     sim.reset_parcels(x, np.zeros_like(x))
     mass = comm.allreduce(float(sim.parcels.mass().sum()))
     weight = mass * 9.81 * (1.0 - gas.density / par.density) / (W_ * depth)
-    for _ in range(200):             # settle without gas
+    for _ in range(n_settle):        # settle without gas
         sim.step()
     ys = np.concatenate(comm.allgather(sim.parcels.x[:, 1]))
     L = np.percentile(ys, 99.5) + HO                    # bed height
@@ -126,9 +129,11 @@ def run_sweep(H, LB, per_parcel, levels, n_level, n_avg):
             e = sim.eps_p.x.array
             eg = 1.0 - e
             f = sim.eps_p.copy()
-            f.x.array[:] = (180 * mu * e ** 2 * U / (eg ** 3 * d ** 2)
-                            + 2 * rho_g * e * U ** 2 / (eg ** 3 * d))
-            ergun = sim.proj.integral(f) / W_
+            f.x.array[:] = 180 * mu * e ** 2 / (eg ** 3 * d ** 2)
+            ergun_A = sim.proj.integral(f) / W_          # Pa / (m/s)
+            f.x.array[:] = 2 * rho_g * e / (eg ** 3 * d)
+            ergun_B = sim.proj.integral(f) / W_          # Pa / (m/s)^2
+            ergun = ergun_A * U + ergun_B * U ** 2
             raw = sim.proj.eps_p(sim.parcels, filtered=False).x.array
             f.x.array[:] = (180 * mu * raw ** 2 * U / ((1 - raw) ** 3 * d ** 2)
                             + 2 * rho_g * raw * U ** 2 / ((1 - raw) ** 3 * d))
@@ -137,10 +142,11 @@ def run_sweep(H, LB, per_parcel, levels, n_level, n_avg):
                 fem.form(sim.eps_p * ds(TAGS["outlet"])))) / W_
             phi_b = comm.allreduce(fem.assemble_scalar(fem.form(sim.phi * ds(TAGS["outlet"])))) / W_
             raw_max = comm.allreduce(raw.max(initial=0.0), op=MPI.MAX)
-            acc.append((U, dp, ergun, tau_p(case, eps_b), eps_b, phi_b, ergun_raw, raw_max))
-        U, dp, ergun, tau_b, eps_b, phi_b, ergun_raw, raw_max = np.mean(acc, axis=0)
+            acc.append((U, dp, ergun, tau_p(case, eps_b), eps_b, phi_b, ergun_raw, raw_max, ergun_A,
+                        ergun_B))
+        U, dp, ergun, tau_b, eps_b, phi_b, ergun_raw, raw_max, A, B = np.mean(acc, axis=0)
         rows.append(dict(k=k, U=U, dp=dp, ergun=ergun, tau_b=tau_b, eps_b=eps_b, phi_b=phi_b,
-                         ergun_raw=ergun_raw, raw_max=raw_max))
+                         ergun_raw=ergun_raw, raw_max=raw_max, A=A, B=B))
     out = dict(rows=rows, weight=weight, U_mf=U_mf, eps_mean=eps_mean, L=L)
     print(f"\nfluidisation ({1e3 * LB:g} mm bed): W = {weight:.2f} Pa, L = {L * 1e3:.2f} mm, "
           f"mean eps_p = {eps_mean:.4f}, analytic U_mf = {U_mf * 1e3:.3f} mm/s")
@@ -196,25 +202,28 @@ def test_deep_fluidised_bed_carries_its_weight_on_the_gas(deep):
         assert r["phi_b"] < 0.06 * W, r
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "no sharp U_mf: dp saturates below the bed weight W because the Harris-Crighton granular "
-    "pressure (Table 3, p_s = 100 Pa) still carries tau_p(eps_b) = 66 Pa = 20 % of W at 2.8 "
-    "U_mf (dp = 256 Pa, W = 336 Pa; dp + tau_p(eps_b) = W holds to 4.3 %); with p_s = 1 Pa, "
-    "which makes tau_p negligible, an open bug appears: the parcels pile into a surface crust "
-    "whose unfiltered eps_p is 1.2-1.5 while the filtered eps_p stays <= eps_cp (bed mean 0.71); "
-    "at p_s = 1 Pa and a 2 mm filter dp reaches 1.04 W at 3.4 U_mf, the crust remaining"))
-def test_fluidised_pressure_drop_equals_weight(sweep):
-    W = sweep["weight"]
-    above = [r for r in sweep["rows"] if r["U"] > 1.2 * sweep["U_mf"]]
-    assert above
-    for r in above:
-        assert r["dp"] == pytest.approx(W, rel=0.05), r
-    # the code's U_mf: where the measured dp(U) first reaches W (linear interpolation)
-    U = np.array([r["U"] for r in sweep["rows"]])
-    dp = np.array([r["dp"] for r in sweep["rows"]])
-    hit = np.flatnonzero(dp >= W)
-    assert hit.size, f"dp never reaches W = {W:.1f} Pa: {dp}"
-    j = hit[0]
-    U_code = U[j] if j == 0 else \
-        U[j - 1] + (W - dp[j - 1]) * (U[j] - U[j - 1]) / (dp[j] - dp[j - 1])
-    assert U_code == pytest.approx(sweep["U_mf"], rel=0.10)
+def test_code_umf_matches_the_analytic_one(deep):
+    """The code's U_mf as a rig measures it (Kunii & Levenspiel): the fixed-bed line through
+    the origin and the measured point below U_mf (dp is linear in U there to ~1e-3: the
+    quadratic Ergun term is 2 rho_g d U / (180 mu eps_g) of the linear one), intersected with
+    the fluidised plateau dp(3 U_mf).  Two analytic references from the same drag law (eq. 7):
+    U_mf of the bed as it is packed, A U + B U^2 = W with A, B the Ergun integrals over the
+    fixed bed's measured eps_p field; and the textbook U_mf at the bed's mean eps_p.
+    Tolerance 10 % (the issue's).  Measured (0.2 s settle): 14.49 mm/s vs 14.60 (field, -0.8 %)
+    and 13.68 (mean eps_p, +5.9 %); with a 0.1 / 0.4 s settle 14.26 / 14.52 vs 14.77 / 14.43
+    (field) and 13.93.  The bed must have settled first: after 0.1 s a point at 0.35 U_mf
+    still read 1.45 x its Ergun value (the bed creeping down through the gas; 1.17 x after
+    0.4 s), which is why the fixed-bed point sits at 0.65 U_mf."""
+    U_mf, W = deep["U_mf"], deep["weight"]
+    fixed = [r for r in deep["rows"] if r["U"] < 0.9 * U_mf]
+    plateau = [r for r in deep["rows"] if r["U"] > 2.5 * U_mf]
+    assert len(fixed) == 1 and len(plateau) == 1
+    (f,), (pl,) = fixed, plateau
+    assert f["dp"] == pytest.approx(f["ergun"], rel=0.10), f      # a fixed bed: Ergun
+    U_code = f["U"] * pl["dp"] / f["dp"]
+    A, B = f["A"], f["B"]
+    U_field = (-A + math.sqrt(A * A + 4.0 * B * W)) / (2.0 * B)
+    print(f"\ncode's U_mf = {U_code * 1e3:.3f} mm/s; analytic: {U_field * 1e3:.3f} (the fixed "
+          f"bed's eps_p field), {U_mf * 1e3:.3f} (mean eps_p {deep['eps_mean']:.4f})")
+    assert U_code == pytest.approx(U_field, rel=0.10)
+    assert U_code == pytest.approx(U_mf, rel=0.10)

@@ -1,0 +1,192 @@
+r"""Frictional (Coulomb) shear stress of the dense particle phase: a model extension.
+
+The paper's particle stress, eq. (9), is an isotropic pressure: it resists compression but a
+bed has no shear strength, so it drains like a liquid (m_dot ~ W H^{1/2}, docs/paper-comparison
+"The discharge law") and parts at a stagnation point instead of resting on an obstacle.  Real
+beads at eps_p near eps_cp are a Coulomb material: they stay rigid until the shear stress
+reaches sin(phi_f) times the normal stress.  Selected by ``frictional.model``:
+
+- ``"none"`` (the default; the paper's model);
+- ``"schaeffer"``: Schaeffer's (1987) frictional viscosity, as MFiX and OpenFOAM's
+  twoPhaseEulerFoam use it, with the model's own granular pressure phi = tau_p (eq. 9, the
+  implicit packing's solution of the previous step) as the frictional pressure:
+
+      sigma_f = 2 mu_f dev(D(u)),     mu_f = sin(phi_f) phi / sqrt(4 I_2D + gamma_0^2),   (S1)
+
+  D(u) = sym(grad u) of the mass-averaged particle velocity u, I_2D = dev(D):dev(D) / 2 its
+  second invariant (``dev`` in the mesh's dimension).  Where it shears, |sigma_f| =
+  sin(phi_f) phi: the Coulomb (Drucker-Prager) yield stress; below yield the material creeps
+  with strain rates below the regularisation rate gamma_0 (``frictional.gamma_0``).
+
+Time integration (fempic.simulation step 3, on the predicted velocity v* before the move):
+the parcels' momentum is deposited on P1, with the weights w_p = m_p (1 + D_p dt) that the
+implicit drag gives every correction (as the packing and the side-wall friction do),
+rho_w = sum phi_i w_p / V_i and j_w = sum phi_i w_p v*_p / V_i.  The frictional momentum
+balance over the step is backward Euler in u, with mu_f lagged (its strain rate from the
+previous step's u):
+
+      (rho_w / dt) (u - j_w / rho_w) = div(2 mu_f dev(D(u)))                               (S2)
+
+weakly with a lumped mass: (rho_w,i m_i / dt) u_i + sum_j A_ij u_j = j_w,i m_i / dt, A the
+form int 2 mu_f dev(D(u)) : D(w) dx.  Boundaries named in ``frictional.no_slip`` are rough
+(u = 0: the beads there rest on the surface); elsewhere the traction is free.  Each parcel
+gets the FLIP increment v*_p += u(x_p) - u_hat(x_p), u_hat = j_w / rho_w.
+
+Properties (tests/test_frictional.py): a rigid motion is untouched (D = 0); without rough
+boundaries sum_p w_p dv_p = sum_i m_i rho_w,i (u - u_hat)_i = -sum_ij A_ij u_j = 0, since
+A 1 = 0: the friction only moves momentum between parcels, and with rough boundaries the
+change is their reaction force; a slab between two rough walls slides under gravity with the
+Coulomb acceleration g - sin(phi_f) phi / (rho_m b) when its yield is exceeded and holds when
+it is not (b the half width, rho_m the mixture's particle density).
+"""
+from __future__ import annotations
+
+import math
+from typing import Dict
+
+import numpy as np
+import ufl
+from dolfinx import fem
+from petsc4py import PETSc
+
+from fempic import compat
+
+__all__ = ["FRICTIONAL_MODELS", "SchaefferFriction", "make_frictional", "NO_SLIP_CHOICES"]
+
+FRICTIONAL_MODELS: Dict[str, type] = {}
+
+#: frictional.no_slip -> the boundary names (fempic.geometry.TAGS) that are rough
+NO_SLIP_CHOICES = {"obstacle": ("obstacle",), "walls": ("walls",),
+                   "obstacle+walls": ("obstacle", "walls"), "none": ()}
+
+
+def _register(name):
+    def deco(cls):
+        cls.name = name
+        FRICTIONAL_MODELS[name] = cls
+        return cls
+    return deco
+
+
+@_register("schaeffer")
+class SchaefferFriction:
+    r"""Schaeffer's frictional viscosity (S1), integrated implicitly over a step (S2).
+
+    proj: the fempic.projection.Projector (P1 deposit, lumped masses, vector space);
+    facet_tags, tags: the mesh's facet markers and the name -> marker map; interp: the
+    fempic.interpolation.Interpolator.  Coefficients: angle_deg (phi_f, degrees), gamma_0
+    (1/s), no_slip (one of NO_SLIP_CHOICES).
+    """
+
+    active = True
+    defaults = {"angle_deg": 25.0, "gamma_0": 0.1, "no_slip": "obstacle"}
+
+    def __init__(self, proj, facet_tags, tags, interp, angle_deg=25.0, gamma_0=0.1,
+                 no_slip="obstacle", petsc_options=None):
+        if not (isinstance(angle_deg, (int, float)) and 0.0 < angle_deg < 90.0):
+            raise ValueError(f"frictional.angle_deg = {angle_deg!r}; allowed: 0 < angle < 90 "
+                             "(degrees, the angle of internal friction phi_f)")
+        if not (isinstance(gamma_0, (int, float)) and gamma_0 > 0 and math.isfinite(gamma_0)):
+            raise ValueError(f"frictional.gamma_0 = {gamma_0!r}; allowed: > 0 (1/s)")
+        if no_slip not in NO_SLIP_CHOICES:
+            raise ValueError(f"frictional.no_slip = {no_slip!r}; allowed: "
+                             f"{', '.join(NO_SLIP_CHOICES)}")
+        self.sin_phi = math.sin(math.radians(angle_deg))
+        self.gamma_0 = float(gamma_0)
+        self.no_slip = no_slip
+        self.proj, self.interp = proj, interp
+        mesh = proj.mesh
+        self.gdim = mesh.geometry.dim
+        self.V, self.perm = proj.vector_space(self.gdim)
+        V = self.V
+        self.p = fem.Function(proj.Q1)                 # frictional pressure phi (Pa)
+        self.u_prev = fem.Function(V)                  # lagged velocity for mu_f
+        self.u = fem.Function(V)
+        self.rhs = fem.Function(V)
+        self._diag = fem.Function(V)
+        self._delta = fem.Function(V)
+        self._dt = fem.Constant(mesh, PETSc.ScalarType(1.0))
+        u, w = ufl.TrialFunction(V), ufl.TestFunction(V)
+        self.mu_f = self._viscosity(self.u_prev)
+        dx = ufl.Measure("dx", domain=mesh, metadata={"quadrature_degree": 2})
+        self._a = compat.form(2.0 * self.mu_f * ufl.inner(ufl.dev(ufl.sym(ufl.grad(u))),
+                                                          ufl.sym(ufl.grad(w))) * dx)
+        fdim = mesh.topology.dim - 1
+        facets = np.concatenate([facet_tags.find(tags[n]) for n in NO_SLIP_CHOICES[no_slip]]
+                                + [np.zeros(0, np.int32)]).astype(np.int32)
+        self.bcs = [compat.dirichlet_bc(np.zeros(self.gdim), V, fdim, facets)]
+        self._A = None
+        opts = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
+        opts.update(petsc_options or {})
+        self._ksp = PETSc.KSP().create(mesh.comm)
+        prefix = f"fempic_frictional_{id(self)}_"
+        self._ksp.setOptionsPrefix(prefix)
+        popt = PETSc.Options()
+        for k, val in opts.items():
+            popt[prefix + k] = val
+        self._ksp.setFromOptions()
+        for k in opts:
+            del popt[prefix + k]
+        # lumped masses m_i per vector block, in V's ordering
+        self._m = np.empty(proj.n_local)
+        self._m[self.perm] = proj.m
+
+    def _viscosity(self, u):
+        """mu_f of (S1) as a UFL expression of the velocity u and the pressure self.p."""
+        Dd = ufl.dev(ufl.sym(ufl.grad(u)))
+        four_I2 = 2.0 * ufl.inner(Dd, Dd)
+        return self.sin_phi * ufl.max_value(self.p, 0.0) / ufl.sqrt(four_I2 + self.gamma_0 ** 2)
+
+    def solve(self, rho_w, j_w, p, dt):
+        """u of (S2) from nodal rho_w (P1 Function, kg/m^3), j_w (vector P1 Function, kg/(m^2
+        s)) and the frictional pressure p (P1 Function or array, Pa); returns (u, u_hat)."""
+        self.p.x.array[:] = p.x.array if hasattr(p, "x") else p
+        rho = np.empty(self.proj.n_local)
+        rho[self.perm] = rho_w.x.array
+        floor = 1e-9 * max(float(np.max(rho, initial=0.0)), 1e-30)
+        rho_f = np.maximum(rho, floor)
+        gd = self.gdim
+        self._A = compat.assemble_matrix(self._a, self.bcs, self._A)
+        self._diag.x.array.reshape(-1, gd)[:] = (rho_f * self._m / dt)[:, None]
+        diag = compat.petsc_vector(self._diag)
+        self._A.setDiagonal(diag, addv=PETSc.InsertMode.ADD_VALUES)
+        self._A.assemble()
+        jw = j_w.x.array.reshape(-1, gd)
+        self.rhs.x.array.reshape(-1, gd)[:] = jw * (self._m / dt)[:, None]
+        b = compat.petsc_vector(self.rhs)
+        compat.set_bc(b, self.bcs)
+        self._ksp.setOperators(self._A)
+        x = compat.petsc_vector(self.u)
+        self._ksp.solve(b, x)
+        if self._ksp.getConvergedReason() < 0:
+            raise RuntimeError(f"frictional stress: the linear solve failed "
+                               f"(KSP reason {self._ksp.getConvergedReason()})")
+        compat.scatter_forward(self.u)
+        u_hat = jw / rho_f[:, None]
+        self.u_prev.x.array[:] = self.u.x.array
+        return self.u, u_hat
+
+    def apply(self, v, parcels, lam, weights, p, dt):
+        """The parcels' velocities after one step of frictional stress (S2); v (N, gdim) is
+        the predicted velocity (not modified), weights w_p = m_p (1 + D_p dt)."""
+        v = np.asarray(v, float)
+        rho_w = self.proj.deposit(weights, parcels, lam=lam)
+        j_w = self.proj.deposit(weights[:, None] * v, parcels, lam=lam)
+        u, u_hat = self.solve(rho_w, j_w, p, dt)
+        self._delta.x.array.reshape(-1, self.gdim)[:] = \
+            u.x.array.reshape(-1, self.gdim) - u_hat
+        compat.scatter_forward(self._delta)
+        return v + self.interp.value(self._delta, parcels.cell, lam)
+
+
+def make_frictional(case, proj, facet_tags, tags, interp):
+    """The case's frictional stress (``[frictional]``), or None for model "none"."""
+    sec = case.frictional
+    if sec.model == "none":
+        return None
+    if sec.model not in FRICTIONAL_MODELS:
+        raise ValueError(f"frictional.model = {sec.model!r}; allowed: none, "
+                         f"{', '.join(sorted(FRICTIONAL_MODELS))}")
+    opts = dict(getattr(case.solver, "frictional", None) or {})
+    return FRICTIONAL_MODELS[sec.model](proj, facet_tags, tags, interp,
+                                        petsc_options=opts, **sec.coeffs)

@@ -1,0 +1,127 @@
+"""The frictional (Coulomb) shear stress extension, fempic.frictional (eqs S1, S2).
+
+References: (1) momentum: without rough boundaries the friction only moves momentum between
+parcels (sum_p w_p dv_p = 0, the FE form's A 1 = 0), to round-off; a rigid motion is
+untouched.  (2) Coulomb's law on a slab between two rough vertical walls under gravity: the
+walls resist with the yield stress tau_y = sin(phi_f) p each, so a slab whose weight exceeds
+2 tau_y per unit height slides with a = g - 2 tau_y / (rho_m B) (B the width of the moving
+material), and one whose weight does not stays (it creeps, at strain rates below gamma_0).
+"""
+import math
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from fempic import compat
+from fempic.case import CaseError, load_case
+from fempic.frictional import SchaefferFriction
+from fempic.geometry import TAGS, create_domain
+from fempic.locate import CellGeometry
+from fempic.projection import Projector
+from fempic.simulation import Simulation
+
+W, H = 0.02, 0.05
+
+
+def _overrides(extra=()):
+    return ["obstacle.shape=none", "outlet.model=distributor", f"outlet.width={W}",
+            f"geometry.width={W}", f"geometry.height={H}", "geometry.feed_height=0.0025",
+            "geometry.outlet_height=0.0025", "mesh.size=0.0025", "mesh.size_obstacle=0.0025",
+            "particles.per_parcel=2000", "particles.eps_init=0.3", "observe.lines_y=[0.01]",
+            *extra]
+
+
+def test_case_keys_are_validated():
+    case = load_case("demos/cases/cylinder_small.toml", ["frictional.model=schaeffer"])
+    assert case.frictional.coeffs == {"angle_deg": 25.0, "gamma_0": 0.1, "no_slip": "obstacle"}
+    with pytest.raises(CaseError, match="frictional.no_slip"):
+        load_case("demos/cases/cylinder_small.toml",
+                  ["frictional.model=schaeffer", "frictional.no_slip=sides"])
+    with pytest.raises(CaseError, match="frictional.angle_deg"):
+        load_case("demos/cases/cylinder_small.toml",
+                  ["frictional.model=schaeffer", "frictional.angle_deg=95"])
+    with pytest.raises(CaseError, match="frictional.model"):
+        load_case("demos/cases/cylinder_small.toml", ["frictional.model=mohr"])
+
+
+@pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="serial check")
+def test_friction_moves_momentum_between_parcels_only():
+    case = load_case("demos/cases/cylinder_small.toml", _overrides(
+        ["frictional.model=schaeffer", "frictional.no_slip=none"]))
+    sim = Simulation(case)
+    p = sim.parcels
+    rng = np.random.default_rng(3)
+    lam = sim.locator.barycentric(p.x, p.cell)
+    w = p.mass() * (1.0 + rng.random(len(p)))
+    phi = 500.0 * rng.random(sim.eps_p.x.array.size)        # Pa, a non-uniform pressure
+    fr = sim.frictional
+    fr.u_prev.x.array[:] = 0.05 * rng.standard_normal(fr.u_prev.x.array.size)
+    v = 0.1 * rng.standard_normal((len(p), 2))
+    v_new = fr.apply(v, p, lam, w, phi, sim.dt)
+    dv = v_new - v
+    # the friction does change the velocities (a fluctuating field is sheared) ...
+    assert np.abs(dv).max() > 1e-3 * np.abs(v).max()
+    # ... but not their weighted sum: round-off of the LU solve on ~1e3 unknowns
+    p_sum = np.abs(w[:, None] * v).sum(axis=0)
+    assert np.all(np.abs((w[:, None] * dv).sum(axis=0)) < 1e-10 * p_sum)
+    # a rigid translation is untouched
+    v0 = np.tile([0.03, -0.2], (len(p), 1))
+    assert np.allclose(fr.apply(v0, p, lam, w, phi, sim.dt), v0, atol=1e-12)
+
+
+def _slab(tau_ratio, steps, dt=5e-4):
+    """A slab of beads (rho_m = 2474 x 0.58) between two rough walls (frictional.no_slip =
+    walls), pressure p uniform with sin(phi_f) p = tau_ratio rho_m g b, falling from rest:
+    the nodal solve (S2) stepped with u_hat = u + g dt.  Returns the times, the mean velocity
+    of the free nodes, their mass per depth and the yield stress."""
+    case = load_case("demos/cases/cylinder_small.toml", _overrides())
+    dom = create_domain(case, MPI.COMM_SELF)
+    mesh = dom.mesh
+    Q1 = compat.scalar_space(mesh, 1)
+    proj = Projector(mesh, Q1, depth=case.geometry.depth, cg=CellGeometry(mesh, dom.facet_tags))
+    fr = SchaefferFriction(proj, dom.facet_tags, TAGS, None, angle_deg=30.0, gamma_0=0.1,
+                           no_slip="walls")
+    rho_m, g, b = 2474.0 * 0.58, 9.81, W / 2
+    tau_y = tau_ratio * rho_m * g * b
+    p = np.full(Q1.dofmap.index_map.size_local + Q1.dofmap.index_map.num_ghosts,
+                tau_y / math.sin(math.radians(30.0)))
+    rho = compat.dolfinx.fem.Function(Q1)
+    rho.x.array[:] = rho_m
+    j = compat.dolfinx.fem.Function(fr.V)
+    u = np.zeros((rho.x.array.size, 2))
+    free = np.ones(len(u), bool)
+    free[np.asarray(fr.bcs[0].dof_indices()[0]) // 2] = False    # unrolled -> block
+    m = fr._m
+    ts, means = [], []
+    for n in range(steps):
+        j.x.array.reshape(-1, 2)[:] = rho_m * (u + np.array([0.0, -g * dt]))
+        sol, _ = fr.solve(rho, j, p, dt)
+        u = sol.x.array.reshape(-1, 2).copy()
+        ts.append((n + 1) * dt)
+        means.append((m[free] * u[free, 1]).sum() / m[free].sum())
+    return np.array(ts), np.array(means), rho_m * m[free].sum(), tau_y
+
+
+@pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="serial check")
+def test_slab_slides_with_the_coulomb_acceleration():
+    ts, ubar, mass, tau_y = _slab(0.5, 200)
+    # the moving material spans the walls' height: the side walls of the column, feed and
+    # outlet sections included (H + 2 x 2.5 mm), both sides
+    a_ref = -(9.81 - 2.0 * tau_y * (H + 0.005) / mass)
+    i0, i1 = np.searchsorted(ts, 0.05), len(ts) - 1
+    a = (ubar[i1] - ubar[i0]) / (ts[i1] - ts[i0])
+    print(f"\nslab, tau_y = {tau_y:.1f} Pa: a = {a:.4f} m/s^2, Coulomb {a_ref:.4f}")
+    # 3 %: the lagged mu_f makes the wall stress exceed tau_y by ~du/u per step (~1.5 % of
+    # the friction force at t = 0.05 s) and the regularisation is negligible at these rates
+    assert a == pytest.approx(a_ref, rel=0.03)
+    assert abs(a_ref) < 0.6 * 9.81         # the friction does act (a free fall: 9.81)
+
+
+@pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="serial check")
+def test_slab_below_yield_holds():
+    ts, ubar, mass, tau_y = _slab(2.0, 200)
+    print(f"\nslab held, tau_y = {tau_y:.1f} Pa: mean velocity after {ts[-1]:.2f} s "
+          f"{ubar[-1] * 1e3:.4f} mm/s (free fall: {9.81 * ts[-1]:.2f} m/s)")
+    # below yield the strain rate stays below gamma_0 = 0.1/s, so |u| < gamma_0 b = 1 mm/s
+    assert abs(ubar[-1]) < 0.1 * W / 2
