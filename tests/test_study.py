@@ -151,8 +151,11 @@ def eps_cp_pair(tmp_path_factory):
     "of v_far.  At full scale with the orifice calibrated to the rig's 261 kg/(m^2 s) the 20 mm "
     "cylinder has neither zone either (k 1.11).  Eq. 9 is a pressure without shear strength: "
     "the model's bed drains like a liquid (tests/test_discharge_law.py), and a liquid parts at "
-    "a stagnation point instead of resting on the obstacle.  The paper sees all three zones for "
-    "every obstacle; see docs/paper-comparison.md"))
+    "a stagnation point instead of resting on the obstacle.  The frictional shear stress "
+    "extension (frictional.model = schaeffer, Coulomb yield sin(25 deg) tau_p) slows the cap to "
+    "11-15 % of v_far (5 and 10 mm cylinders) and gives a separation zone by the eps_p criterion, "
+    "but no cell below 5 %.  The paper sees all three zones for every obstacle; see "
+    "docs/paper-comparison.md"))
 def test_three_zones_around_the_cylinder(eps_cp_pair):
     row, s = eps_cp_pair[0.60]
     z = s["zones"]
