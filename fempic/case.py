@@ -193,6 +193,19 @@ MODEL_COEFFS: dict[str, dict[str, dict[str, CoeffSpec]]] = {
                                  doc="rough boundaries (u = 0 for the frictional solve): "
                                      "obstacle | walls | obstacle+walls | none"),
         },
+        "coulomb": {
+            "angle_deg": CoeffSpec(default=25.0, lo=0.0, hi=90.0, lo_open=True, hi_open=True,
+                                   unit="degree",
+                                   doc="angle of internal friction phi_f (yield sin(phi_f) "
+                                       "tau_p, rate independent; fempic.frictional)"),
+            "no_slip": CoeffSpec(kind="str", default="obstacle",
+                                 choices=("obstacle", "walls", "obstacle+walls", "none"),
+                                 doc="rough boundaries (u = 0 for the frictional solve)"),
+            "max_it": CoeffSpec(kind="int", default=30, lo=1,
+                                doc="augmented-Lagrangian iterations per step, at most"),
+            "tol": CoeffSpec(default=1e-3, lo=0.0, hi=1.0, lo_open=True, hi_open=True,
+                             doc="relative L2 tolerance of |dev D(u) - gamma|"),
+        },
     },
 }
 
@@ -393,7 +406,8 @@ class Frictional(_Family):
     """Frictional (Coulomb) shear stress of the dense bed: a model extension (not in the
     paper's eqs 1-9; fempic.frictional)."""
     model: str = _spec("none", doc="none | schaeffer (eq S1: mu_f = sin(phi_f) tau_p / "
-                                   "sqrt(4 I_2D + gamma_0^2))")
+                                   "sqrt(4 I_2D + gamma_0^2)) | coulomb (the rate-independent "
+                                   "limit, eq C1)")
     coeffs: dict = _spec(default_factory=dict, doc="further coefficients of the model")
 
 

@@ -33,6 +33,19 @@ def vector_space(mesh, degree=2, family="CG"):
     return dolfinx.fem.VectorFunctionSpace(mesh, (family, degree))
 
 
+def tensor_space(mesh, degree=0, family="DG"):
+    return dolfinx.fem.TensorFunctionSpace(mesh, (family, degree))
+
+
+def cell_volumes(mesh):
+    """Volume (area in 2D) of each local cell, owned then ghosts (simplices)."""
+    import math
+    x = mesh.geometry.x[:, :mesh.geometry.dim]
+    nodes = geometry_dofs(mesh)[:, :mesh.topology.dim + 1]
+    e = x[nodes[:, 1:]] - x[nodes[:, :1]]
+    return np.abs(np.linalg.det(e)) / math.factorial(mesh.topology.dim)
+
+
 def form(expr, jit_params=None):
     """Compile a UFL form (dolfinx 0.5 spells the options jit_params)."""
     if jit_params is None:

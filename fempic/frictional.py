@@ -47,11 +47,13 @@ from typing import Dict
 import numpy as np
 import ufl
 from dolfinx import fem
+from mpi4py import MPI
 from petsc4py import PETSc
 
 from fempic import compat
 
-__all__ = ["FRICTIONAL_MODELS", "SchaefferFriction", "make_frictional", "NO_SLIP_CHOICES"]
+__all__ = ["FRICTIONAL_MODELS", "SchaefferFriction", "CoulombPlastic", "make_frictional",
+           "NO_SLIP_CHOICES"]
 
 FRICTIONAL_MODELS: Dict[str, type] = {}
 
@@ -68,49 +70,33 @@ def _register(name):
     return deco
 
 
-@_register("schaeffer")
-class SchaefferFriction:
-    r"""Schaeffer's frictional viscosity (S1), integrated implicitly over a step (S2).
-
-    proj: the fempic.projection.Projector (P1 deposit, lumped masses, vector space);
-    facet_tags, tags: the mesh's facet markers and the name -> marker map; interp: the
-    fempic.interpolation.Interpolator.  Coefficients: angle_deg (phi_f, degrees), gamma_0
-    (1/s), no_slip (one of NO_SLIP_CHOICES).
-    """
+class _FrictionBase:
+    """What both frictional models share: coefficients, spaces, rough boundaries, the lumped
+    mass, the KSP, and the parcel side (deposit, solve, FLIP increment)."""
 
     active = True
-    defaults = {"angle_deg": 25.0, "gamma_0": 0.1, "no_slip": "obstacle"}
 
-    def __init__(self, proj, facet_tags, tags, interp, angle_deg=25.0, gamma_0=0.1,
-                 no_slip="obstacle", petsc_options=None):
+    def __init__(self, proj, facet_tags, tags, interp, angle_deg, no_slip, petsc_options):
         if not (isinstance(angle_deg, (int, float)) and 0.0 < angle_deg < 90.0):
             raise ValueError(f"frictional.angle_deg = {angle_deg!r}; allowed: 0 < angle < 90 "
                              "(degrees, the angle of internal friction phi_f)")
-        if not (isinstance(gamma_0, (int, float)) and gamma_0 > 0 and math.isfinite(gamma_0)):
-            raise ValueError(f"frictional.gamma_0 = {gamma_0!r}; allowed: > 0 (1/s)")
         if no_slip not in NO_SLIP_CHOICES:
             raise ValueError(f"frictional.no_slip = {no_slip!r}; allowed: "
                              f"{', '.join(NO_SLIP_CHOICES)}")
         self.sin_phi = math.sin(math.radians(angle_deg))
-        self.gamma_0 = float(gamma_0)
         self.no_slip = no_slip
         self.proj, self.interp = proj, interp
         mesh = proj.mesh
+        self.mesh = mesh
         self.gdim = mesh.geometry.dim
         self.V, self.perm = proj.vector_space(self.gdim)
         V = self.V
         self.p = fem.Function(proj.Q1)                 # frictional pressure phi (Pa)
-        self.u_prev = fem.Function(V)                  # lagged velocity for mu_f
         self.u = fem.Function(V)
         self.rhs = fem.Function(V)
         self._diag = fem.Function(V)
         self._delta = fem.Function(V)
-        self._dt = fem.Constant(mesh, PETSc.ScalarType(1.0))
-        u, w = ufl.TrialFunction(V), ufl.TestFunction(V)
-        self.mu_f = self._viscosity(self.u_prev)
-        dx = ufl.Measure("dx", domain=mesh, metadata={"quadrature_degree": 2})
-        self._a = compat.form(2.0 * self.mu_f * ufl.inner(ufl.dev(ufl.sym(ufl.grad(u))),
-                                                          ufl.sym(ufl.grad(w))) * dx)
+        self._dx = ufl.Measure("dx", domain=mesh, metadata={"quadrature_degree": 2})
         fdim = mesh.topology.dim - 1
         facets = np.concatenate([facet_tags.find(tags[n]) for n in NO_SLIP_CHOICES[no_slip]]
                                 + [np.zeros(0, np.int32)]).astype(np.int32)
@@ -131,40 +117,30 @@ class SchaefferFriction:
         self._m = np.empty(proj.n_local)
         self._m[self.perm] = proj.m
 
-    def _viscosity(self, u):
-        """mu_f of (S1) as a UFL expression of the velocity u and the pressure self.p."""
-        Dd = ufl.dev(ufl.sym(ufl.grad(u)))
-        four_I2 = 2.0 * ufl.inner(Dd, Dd)
-        return self.sin_phi * ufl.max_value(self.p, 0.0) / ufl.sqrt(four_I2 + self.gamma_0 ** 2)
+    def _operator(self, a_form, rho_f, dt):
+        """Assemble a_form (with the rough boundaries) plus the lumped mass rho_f m / dt."""
+        self._A = compat.assemble_matrix(a_form, self.bcs, self._A)
+        self._diag.x.array.reshape(-1, self.gdim)[:] = (rho_f * self._m / dt)[:, None]
+        self._A.setDiagonal(compat.petsc_vector(self._diag), addv=PETSc.InsertMode.ADD_VALUES)
+        self._A.assemble()
+        self._ksp.setOperators(self._A)
 
-    def solve(self, rho_w, j_w, p, dt):
-        """u of (S2) from nodal rho_w (P1 Function, kg/m^3), j_w (vector P1 Function, kg/(m^2
-        s)) and the frictional pressure p (P1 Function or array, Pa); returns (u, u_hat)."""
+    def _linear_solve(self, b):
+        compat.set_bc(b, self.bcs)
+        self._ksp.solve(b, compat.petsc_vector(self.u))
+        if self._ksp.getConvergedReason() < 0:
+            raise RuntimeError(f"frictional stress: the linear solve failed "
+                               f"(KSP reason {self._ksp.getConvergedReason()})")
+        compat.scatter_forward(self.u)
+
+    def _inputs(self, rho_w, j_w, p):
         self.p.x.array[:] = p.x.array if hasattr(p, "x") else p
         rho = np.empty(self.proj.n_local)
         rho[self.perm] = rho_w.x.array
         floor = 1e-9 * max(float(np.max(rho, initial=0.0)), 1e-30)
         rho_f = np.maximum(rho, floor)
-        gd = self.gdim
-        self._A = compat.assemble_matrix(self._a, self.bcs, self._A)
-        self._diag.x.array.reshape(-1, gd)[:] = (rho_f * self._m / dt)[:, None]
-        diag = compat.petsc_vector(self._diag)
-        self._A.setDiagonal(diag, addv=PETSc.InsertMode.ADD_VALUES)
-        self._A.assemble()
-        jw = j_w.x.array.reshape(-1, gd)
-        self.rhs.x.array.reshape(-1, gd)[:] = jw * (self._m / dt)[:, None]
-        b = compat.petsc_vector(self.rhs)
-        compat.set_bc(b, self.bcs)
-        self._ksp.setOperators(self._A)
-        x = compat.petsc_vector(self.u)
-        self._ksp.solve(b, x)
-        if self._ksp.getConvergedReason() < 0:
-            raise RuntimeError(f"frictional stress: the linear solve failed "
-                               f"(KSP reason {self._ksp.getConvergedReason()})")
-        compat.scatter_forward(self.u)
-        u_hat = jw / rho_f[:, None]
-        self.u_prev.x.array[:] = self.u.x.array
-        return self.u, u_hat
+        jw = j_w.x.array.reshape(-1, self.gdim)
+        return rho_f, jw
 
     def apply(self, v, parcels, lam, weights, p, dt):
         """The parcels' velocities after one step of frictional stress (S2); v (N, gdim) is
@@ -177,6 +153,145 @@ class SchaefferFriction:
             u.x.array.reshape(-1, self.gdim) - u_hat
         compat.scatter_forward(self._delta)
         return v + self.interp.value(self._delta, parcels.cell, lam)
+
+
+@_register("schaeffer")
+class SchaefferFriction(_FrictionBase):
+    r"""Schaeffer's frictional viscosity (S1), integrated implicitly over a step (S2).
+
+    proj: the fempic.projection.Projector (P1 deposit, lumped masses, vector space);
+    facet_tags, tags: the mesh's facet markers and the name -> marker map; interp: the
+    fempic.interpolation.Interpolator.  Coefficients: angle_deg (phi_f, degrees), gamma_0
+    (1/s), no_slip (one of NO_SLIP_CHOICES).
+    """
+
+    defaults = {"angle_deg": 25.0, "gamma_0": 0.1, "no_slip": "obstacle"}
+
+    def __init__(self, proj, facet_tags, tags, interp, angle_deg=25.0, gamma_0=0.1,
+                 no_slip="obstacle", petsc_options=None):
+        super().__init__(proj, facet_tags, tags, interp, angle_deg, no_slip, petsc_options)
+        if not (isinstance(gamma_0, (int, float)) and gamma_0 > 0 and math.isfinite(gamma_0)):
+            raise ValueError(f"frictional.gamma_0 = {gamma_0!r}; allowed: > 0 (1/s)")
+        self.gamma_0 = float(gamma_0)
+        self.u_prev = fem.Function(self.V)             # lagged velocity for mu_f
+        u, w = ufl.TrialFunction(self.V), ufl.TestFunction(self.V)
+        self.mu_f = self._viscosity(self.u_prev)
+        self._a = compat.form(2.0 * self.mu_f * ufl.inner(ufl.dev(ufl.sym(ufl.grad(u))),
+                                                          ufl.sym(ufl.grad(w))) * self._dx)
+
+    def _viscosity(self, u):
+        """mu_f of (S1) as a UFL expression of the velocity u and the pressure self.p."""
+        Dd = ufl.dev(ufl.sym(ufl.grad(u)))
+        four_I2 = 2.0 * ufl.inner(Dd, Dd)
+        return self.sin_phi * ufl.max_value(self.p, 0.0) / ufl.sqrt(four_I2 + self.gamma_0 ** 2)
+
+    def solve(self, rho_w, j_w, p, dt):
+        """u of (S2) from nodal rho_w (P1 Function, kg/m^3), j_w (vector P1 Function, kg/(m^2
+        s)) and the frictional pressure p (P1 Function or array, Pa); returns (u, u_hat)."""
+        rho_f, jw = self._inputs(rho_w, j_w, p)
+        self._operator(self._a, rho_f, dt)
+        self.rhs.x.array.reshape(-1, self.gdim)[:] = jw * (self._m / dt)[:, None]
+        self._linear_solve(compat.petsc_vector(self.rhs))
+        self.u_prev.x.array[:] = self.u.x.array
+        return self.u, jw / rho_f[:, None]
+
+
+@_register("coulomb")
+class CoulombPlastic(_FrictionBase):
+    r"""Rate-independent Coulomb plasticity: the exact yield of (S1) with gamma_0 -> 0, solved
+    by the augmented Lagrangian method (Glowinski's ALG2, as for Bingham fluids).
+
+    The step (S2) is the minimiser of the convex functional
+
+        J(u) = sum_i (rho_w,i m_i / 2 dt) |u_i - u_hat_i|^2 + int tau_y |dev D(u)| dx,
+        tau_y = sin(phi_f) phi,  |A| = sqrt(2 A:A)                                    (C1)
+
+    (the plastic dissipation of a Coulomb material at yield stress tau_y; |dev D| is the shear
+    rate of a simple shear).  With gamma ~ dev D(u) per cell (DG0), its multiplier lambda and
+    r > 0, each iteration does
+        u:      (rho_w m / dt) u + 2 r int dev D(u) : D(w) = (rho_w m / dt) u_hat
+                                                        + 2 int (r gamma - lambda) : D(w)
+        gamma:  xi = dev D(u) + lambda / r,  gamma = max(0, 1 - tau_y / (r |xi|)) xi
+        lambda: lambda += r (dev D(u) - gamma)                                         (C2)
+    until |dev D(u) - gamma| <= tol |dev D(u)| (L2 over the mesh) or max_it.  Where the stress
+    a region needs stays below tau_y, gamma = 0 exactly: it is rigid, without the regularised
+    model's creep.  r = max(rho_w) h^2 / dt (h the mean cell size) balances the two operators;
+    gamma and lambda are kept from step to step (a warm start).
+    """
+
+    defaults = {"angle_deg": 25.0, "no_slip": "obstacle", "max_it": 30, "tol": 1e-3}
+
+    def __init__(self, proj, facet_tags, tags, interp, angle_deg=25.0, no_slip="obstacle",
+                 max_it=30, tol=1e-3, petsc_options=None):
+        super().__init__(proj, facet_tags, tags, interp, angle_deg, no_slip, petsc_options)
+        if not (isinstance(max_it, int) and max_it >= 1):
+            raise ValueError(f"frictional.max_it = {max_it!r}; allowed: an integer >= 1")
+        if not (isinstance(tol, (int, float)) and 0 < tol < 1):
+            raise ValueError(f"frictional.tol = {tol!r}; allowed: 0 < tol < 1")
+        self.max_it, self.tol = int(max_it), float(tol)
+        mesh, gd = self.mesh, self.gdim
+        T0 = compat.tensor_space(mesh, 0, "DG")
+        S0 = compat.scalar_space(mesh, 0, "DG")
+        self.gamma, self.lam = fem.Function(T0), fem.Function(T0)
+        self._devD, self._tau = fem.Function(T0), fem.Function(S0)
+        self._e_devD = compat.expression(ufl.dev(ufl.sym(ufl.grad(self.u))), T0)
+        self._e_tau = compat.expression(self.sin_phi * ufl.max_value(self.p, 0.0), S0)
+        self._r = fem.Constant(mesh, PETSc.ScalarType(1.0))
+        u, w = ufl.TrialFunction(self.V), ufl.TestFunction(self.V)
+        Dw = ufl.sym(ufl.grad(w))
+        self._a = compat.form(2.0 * self._r * ufl.inner(ufl.dev(ufl.sym(ufl.grad(u))), Dw)
+                              * self._dx)
+        self._L = compat.form(2.0 * ufl.inner(self._r * self.gamma - self.lam, Dw) * self._dx)
+        n_cells = mesh.comm.allreduce(mesh.topology.index_map(mesh.topology.dim).size_local)
+        self.h = (proj.total_m / n_cells) ** (1.0 / gd)
+        imap = mesh.topology.index_map(mesh.topology.dim)
+        self._n_own = imap.size_local
+        self._vol = compat.cell_volumes(mesh)[:self._n_own]
+        self.iterations = 0
+
+    def reset(self):
+        """Forget the warm start (gamma = lambda = 0): the next step starts stress-free."""
+        self.gamma.x.array[:] = 0.0
+        self.lam.x.array[:] = 0.0
+
+    def _norm(self, t):
+        a = t.reshape(-1, self.gdim, self.gdim)[:self._n_own]
+        return np.sqrt(2.0 * np.einsum("cij,cij->c", a, a))
+
+    def solve(self, rho_w, j_w, p, dt):
+        """u of (C1) from nodal rho_w, j_w and the frictional pressure p; returns (u, u_hat)."""
+        rho_f, jw = self._inputs(rho_w, j_w, p)
+        comm = self.mesh.comm
+        r = comm.allreduce(float(np.max(rho_f, initial=0.0)), op=MPI.MAX) * self.h ** 2 / dt
+        if r != float(self._r.value):       # lambda / r is what carries over between steps
+            self._r.value = r
+        self._operator(self._a, rho_f, dt)
+        self._tau.interpolate(self._e_tau)
+        tau = self._tau.x.array
+        gd = self.gdim
+        base = jw * (self._m / dt)[:, None]
+        b = compat.petsc_vector(self.rhs)
+        for it in range(1, self.max_it + 1):
+            compat.assemble_vector(self._L, b)
+            compat.ghost_update_add(b)
+            with b.localForm() as loc:
+                loc.array[:] += base.ravel()[:loc.array.size]
+            self._linear_solve(b)
+            self._devD.interpolate(self._e_devD)
+            D = self._devD.x.array.reshape(-1, gd, gd)
+            xi = D + self.lam.x.array.reshape(-1, gd, gd) / r
+            nxi = np.sqrt(2.0 * np.einsum("cij,cij->c", xi, xi))
+            shrink = np.maximum(0.0, 1.0 - tau / np.maximum(r * nxi, 1e-300))
+            g = shrink[:, None, None] * xi
+            res = D - g
+            self.gamma.x.array[:] = g.ravel()
+            self.lam.x.array[:] += r * res.ravel()
+            num = comm.allreduce(float(self._vol @ self._norm(res.ravel()) ** 2))
+            den = comm.allreduce(float(self._vol @ self._norm(D.ravel()) ** 2))
+            if num <= self.tol ** 2 * max(den, 1e-300):
+                break
+        self.iterations = it
+        return self.u, jw / rho_f[:, None]
 
 
 def make_frictional(case, proj, facet_tags, tags, interp):

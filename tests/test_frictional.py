@@ -1,4 +1,5 @@
-"""The frictional (Coulomb) shear stress extension, fempic.frictional (eqs S1, S2).
+"""The frictional (Coulomb) shear stress extension, fempic.frictional: the regularised
+Schaeffer model (eqs S1, S2) and its rate-independent limit solved exactly (coulomb, C1, C2).
 
 References: (1) momentum: without rough boundaries the friction only moves momentum between
 parcels (sum_p w_p dv_p = 0, the FE form's A 1 = 0), to round-off; a rigid motion is
@@ -15,7 +16,7 @@ from mpi4py import MPI
 
 from fempic import compat
 from fempic.case import CaseError, load_case
-from fempic.frictional import SchaefferFriction
+from fempic.frictional import CoulombPlastic, SchaefferFriction
 from fempic.geometry import TAGS, create_domain
 from fempic.locate import CellGeometry
 from fempic.projection import Projector
@@ -43,12 +44,18 @@ def test_case_keys_are_validated():
                   ["frictional.model=schaeffer", "frictional.angle_deg=95"])
     with pytest.raises(CaseError, match="frictional.model"):
         load_case("demos/cases/cylinder_small.toml", ["frictional.model=mohr"])
+    with pytest.raises(CaseError, match="frictional.gamma_0"):     # a schaeffer coefficient
+        load_case("demos/cases/cylinder_small.toml",
+                  ["frictional.model=coulomb", "frictional.gamma_0=0.1"])
+    case = load_case("demos/cases/cylinder_small.toml", ["frictional.model=coulomb"])
+    assert case.frictional.coeffs["max_it"] == 30 and case.frictional.coeffs["tol"] == 1e-3
 
 
 @pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="serial check")
-def test_friction_moves_momentum_between_parcels_only():
+@pytest.mark.parametrize("model", ["schaeffer", "coulomb"])
+def test_friction_moves_momentum_between_parcels_only(model):
     case = load_case("demos/cases/cylinder_small.toml", _overrides(
-        ["frictional.model=schaeffer", "frictional.no_slip=none"]))
+        [f"frictional.model={model}", "frictional.no_slip=none"]))
     sim = Simulation(case)
     p = sim.parcels
     rng = np.random.default_rng(3)
@@ -56,7 +63,8 @@ def test_friction_moves_momentum_between_parcels_only():
     w = p.mass() * (1.0 + rng.random(len(p)))
     phi = 500.0 * rng.random(sim.eps_p.x.array.size)        # Pa, a non-uniform pressure
     fr = sim.frictional
-    fr.u_prev.x.array[:] = 0.05 * rng.standard_normal(fr.u_prev.x.array.size)
+    if model == "schaeffer":      # a lagged velocity field with shear, for a varied mu_f
+        fr.u_prev.x.array[:] = 0.05 * rng.standard_normal(fr.u_prev.x.array.size)
     v = 0.1 * rng.standard_normal((len(p), 2))
     v_new = fr.apply(v, p, lam, w, phi, sim.dt)
     dv = v_new - v
@@ -65,12 +73,21 @@ def test_friction_moves_momentum_between_parcels_only():
     # ... but not their weighted sum: round-off of the LU solve on ~1e3 unknowns
     p_sum = np.abs(w[:, None] * v).sum(axis=0)
     assert np.all(np.abs((w[:, None] * dv).sum(axis=0)) < 1e-10 * p_sum)
-    # a rigid translation is untouched
+    # a rigid translation is untouched (coulomb: from a stress-free start; its warm-started
+    # multiplier from the sheared call above is a stress the rigid step does not need)
+    if model == "coulomb":
+        fr.reset()
     v0 = np.tile([0.03, -0.2], (len(p), 1))
     assert np.allclose(fr.apply(v0, p, lam, w, phi, sim.dt), v0, atol=1e-12)
 
 
-def _slab(tau_ratio, steps, dt=5e-4):
+MODELS = {"schaeffer": lambda proj, ft: SchaefferFriction(proj, ft, TAGS, None, angle_deg=30.0,
+                                                         gamma_0=0.1, no_slip="walls"),
+          "coulomb": lambda proj, ft: CoulombPlastic(proj, ft, TAGS, None, angle_deg=30.0,
+                                                     no_slip="walls", max_it=200, tol=1e-6)}
+
+
+def _slab(tau_ratio, steps, model="schaeffer", dt=5e-4):
     """A slab of beads (rho_m = 2474 x 0.58) between two rough walls (frictional.no_slip =
     walls), pressure p uniform with sin(phi_f) p = tau_ratio rho_m g b, falling from rest:
     the nodal solve (S2) stepped with u_hat = u + g dt.  Returns the times, the mean velocity
@@ -80,8 +97,7 @@ def _slab(tau_ratio, steps, dt=5e-4):
     mesh = dom.mesh
     Q1 = compat.scalar_space(mesh, 1)
     proj = Projector(mesh, Q1, depth=case.geometry.depth, cg=CellGeometry(mesh, dom.facet_tags))
-    fr = SchaefferFriction(proj, dom.facet_tags, TAGS, None, angle_deg=30.0, gamma_0=0.1,
-                           no_slip="walls")
+    fr = MODELS[model](proj, dom.facet_tags)
     rho_m, g, b = 2474.0 * 0.58, 9.81, W / 2
     tau_y = tau_ratio * rho_m * g * b
     p = np.full(Q1.dofmap.index_map.size_local + Q1.dofmap.index_map.num_ghosts,
@@ -104,8 +120,9 @@ def _slab(tau_ratio, steps, dt=5e-4):
 
 
 @pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="serial check")
-def test_slab_slides_with_the_coulomb_acceleration():
-    ts, ubar, mass, tau_y = _slab(0.5, 200)
+@pytest.mark.parametrize("model", sorted(MODELS))
+def test_slab_slides_with_the_coulomb_acceleration(model):
+    ts, ubar, mass, tau_y = _slab(0.5, 200, model)
     # the moving material spans the walls' height: the side walls of the column, feed and
     # outlet sections included (H + 2 x 2.5 mm), both sides
     a_ref = -(9.81 - 2.0 * tau_y * (H + 0.005) / mass)
@@ -119,8 +136,9 @@ def test_slab_slides_with_the_coulomb_acceleration():
 
 
 @pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="serial check")
-def test_slab_below_yield_holds():
-    ts, ubar, mass, tau_y = _slab(2.0, 200)
+@pytest.mark.parametrize("model", sorted(MODELS))
+def test_slab_below_yield_holds(model):
+    ts, ubar, mass, tau_y = _slab(2.0, 200, model)
     print(f"\nslab held, tau_y = {tau_y:.1f} Pa: mean velocity after {ts[-1]:.2f} s "
           f"{ubar[-1] * 1e3:.4f} mm/s (free fall: {9.81 * ts[-1]:.2f} m/s)")
     # below yield the strain rate stays below gamma_0 = 0.1/s, so |u| < gamma_0 b = 1 mm/s

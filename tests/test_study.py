@@ -138,32 +138,31 @@ def eps_cp_pair(tmp_path_factory):
     jobs = [(apply_overrides(case, {"particles.eps_cp": e, "particles.eps_feed": e - 0.05,
                                     "particles.eps_init": e - 0.05}), out / f"eps_cp={e}")
             for e in (0.60, 0.64)]
+    # the same standard run with the rate-independent frictional stress (fempic.frictional)
+    jobs.append((apply_overrides(jobs[0][0], {"frictional.model": "coulomb"}), out / "coulomb"))
     rows = study.run_many(jobs, log=lambda s: None)
-    return {e: (r, _summary(r["run_dir"])) for e, r in zip((0.60, 0.64), rows)}
+    return {e: (r, _summary(r["run_dir"])) for e, r in zip((0.60, 0.64, "coulomb"), rows)}
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "fempic shows no stagnant zone above the reduced case's cylinder (area 0 in every run) and, "
-    "with the shipped collision damping, no separation zone either: the flow is symmetric "
-    "(peaks 0.349 / 0.353 m/s), k = 1.22 > 1, but the cap above and the wake below move at "
-    "0.12-0.15 m/s, 40-50 % of v_far = 0.29 m/s, not below 5 %; without damping the flow is "
-    "lopsided; side-wall friction (walls.mu_w 0.1, 0.3, with damping) keeps the cap at ~50 % "
-    "of v_far.  At full scale with the orifice calibrated to the rig's 261 kg/(m^2 s) the 20 mm "
-    "cylinder has neither zone either (k 1.11).  Eq. 9 is a pressure without shear strength: "
-    "the model's bed drains like a liquid (tests/test_discharge_law.py), and a liquid parts at "
-    "a stagnation point instead of resting on the obstacle.  The frictional shear stress "
-    "extension (frictional.model = schaeffer, Coulomb yield sin(25 deg) tau_p) slows the cap to "
-    "11-15 % of v_far (5 and 10 mm cylinders) and gives a separation zone by the eps_p criterion, "
-    "but no cell below 5 %.  The paper sees all three zones for every obstacle; see "
-    "docs/paper-comparison.md"))
 def test_three_zones_around_the_cylinder(eps_cp_pair):
-    row, s = eps_cp_pair[0.60]
-    z = s["zones"]
-    # the paper's Fig. 5: a stagnant cap above (nonzero area, some height), a slip-shear band
-    # beside with the velocity peak k > 1 (eq. 10), a separation zone below
-    assert z["separation"]["area"] > 0, z["separation"]
+    """The paper's Fig. 5: a stagnant cap above the obstacle (nonzero area and height), a
+    slip-shear band beside with the velocity peak k > 1 (eq. 10), a separation zone below, for
+    every obstacle.  The paper's model as fempic solves it (eq. 9 only, the control run) has no
+    stagnant zone: its bed drains like a liquid (tests/test_discharge_law.py) and its cap moves
+    at 40-50 % of v_far, not below 5 %.  With the rate-independent Coulomb stress of the beads
+    (frictional.model = coulomb, phi_f = 25 deg, rough obstacle) all three zones appear.
+    Measured (two seeds): stagnant 12.5 mm^2, 2.5 mm high (the two 2.5 mm cells on the
+    cylinder's top at 1.1-3.4 % of v_far), k 1.129-1.133, separation 12.5 mm^2 (eps_p), m_dot
+    109.7-109.8 kg/(m^2 s) vs the control's 350.  Caveat (docs/paper-comparison.md): the cap's
+    cells hold eps_p 0.85-0.89 > eps_cp, the sub-filter over-packing the 4 mm filter cannot
+    see on a 5 mm cylinder."""
+    (_, s0), (_, s1) = eps_cp_pair[0.60], eps_cp_pair["coulomb"]
+    print(f"\nzones, paper's model: {s0['zones']['stagnant']}, k {s0['k']:.3f}; with coulomb: "
+          f"{s1['zones']['stagnant']}, k {s1['k']:.3f}, separation {s1['zones']['separation']}")
+    z = s1["zones"]
     assert z["stagnant"]["area"] > 0 and z["stagnant"]["height"] > 0, z["stagnant"]
-    assert s["k"] > 1, s["k_detail"]
+    assert s1["k"] > 1, s1["k_detail"]
+    assert z["separation"]["area"] > 0, z["separation"]
 
 
 def test_m_dot_rises_with_eps_cp(eps_cp_pair):
@@ -179,7 +178,8 @@ def test_m_dot_rises_with_eps_cp(eps_cp_pair):
 
 
 def test_eps_cp_runs_conserve_mass(eps_cp_pair):
-    """The physics runs themselves are sound: no parcel lost, discharge > 0."""
+    """The physics runs themselves are sound: no parcel lost, discharge > 0 (the Coulomb run
+    too)."""
     for r, s in eps_cp_pair.values():
         assert s["mass_balance"]["lost"] == 0 and r["lost_kg"] == 0
         assert s["mass_balance"]["injected"] == pytest.approx(
