@@ -172,7 +172,8 @@ class Simulation:
         self.fed = 0          # parcels fed by the silo so far (global)
         self._c = None
         self.filtered = self.proj.length > 0
-        self.stats = {"wall_hits": 0, "reverted": 0, "migrated": 0, "packing_iterations": 0}
+        self.stats = {"wall_hits": 0, "reverted": 0, "migrated": 0, "packing_iterations": 0,
+                      "frictional_iterations": 0}
         self._fill()
         self.deposit_eps()
         self.gas.eps_g_n.x.array[:] = self.gas.eps_g.x.array
@@ -300,6 +301,7 @@ class Simulation:
         if self.frictional is not None:
             phi = (self.stress.tau(self.eps_p.x.array) if self.phi is None else self.phi)
             v_star = self.frictional.apply(v_star, p, lam, p.mass() * (1.0 + D * dt), phi, dt)
+            self.stats["frictional_iterations"] += getattr(self.frictional, "iterations", 1)
         if self.friction is not None:
             tau_p = (self.stress.tau(eps_p) if self.phi is None
                      else self.interp.value(self.phi, p.cell, lam))
