@@ -165,6 +165,20 @@ def dirichlet_bc(value, V, facet_dim, facets):
     return dolfinx.fem.dirichletbc(np.asarray(value, dtype=ScalarType), dofs, V)
 
 
+def ksp(comm, prefix, options):
+    """A PETSc KSP configured from `options` (option name -> value) under its own prefix; the
+    global options database is left as it was."""
+    k = PETSc.KSP().create(comm)
+    k.setOptionsPrefix(prefix)
+    popt = PETSc.Options()
+    for key, val in options.items():
+        popt[prefix + key] = val
+    k.setFromOptions()
+    for key in options:
+        del popt[prefix + key]
+    return k
+
+
 def xdmf_file(comm, path, mode="w"):
     return dolfinx.io.XDMFFile(comm, str(path), mode)
 

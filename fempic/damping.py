@@ -28,17 +28,15 @@ from typing import Dict, Mapping
 
 import numpy as np
 
+from fempic.registry import register_in
+
 __all__ = ["DAMPING_MODELS", "NoDamping", "Relaxation", "make_damping"]
 
 DAMPING_MODELS: Dict[str, type] = {}
 
 
 def _register(name):
-    def deco(cls):
-        cls.name = name
-        DAMPING_MODELS[name] = cls
-        return cls
-    return deco
+    return register_in(DAMPING_MODELS, name)
 
 
 @_register("none")

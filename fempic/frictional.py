@@ -51,6 +51,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from fempic import compat
+from fempic.registry import register_in
 
 __all__ = ["FRICTIONAL_MODELS", "SchaefferFriction", "CoulombPlastic", "make_frictional",
            "NO_SLIP_CHOICES"]
@@ -63,11 +64,7 @@ NO_SLIP_CHOICES = {"obstacle": ("obstacle",), "walls": ("walls",),
 
 
 def _register(name):
-    def deco(cls):
-        cls.name = name
-        FRICTIONAL_MODELS[name] = cls
-        return cls
-    return deco
+    return register_in(FRICTIONAL_MODELS, name)
 
 
 class _FrictionBase:
@@ -104,15 +101,7 @@ class _FrictionBase:
         self._A = None
         opts = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
         opts.update(petsc_options or {})
-        self._ksp = PETSc.KSP().create(mesh.comm)
-        prefix = f"fempic_frictional_{id(self)}_"
-        self._ksp.setOptionsPrefix(prefix)
-        popt = PETSc.Options()
-        for k, val in opts.items():
-            popt[prefix + k] = val
-        self._ksp.setFromOptions()
-        for k in opts:
-            del popt[prefix + k]
+        self._ksp = compat.ksp(mesh.comm, f"fempic_frictional_{id(self)}_", opts)
         # lumped masses m_i per vector block, in V's ordering
         self._m = np.empty(proj.n_local)
         self._m[self.perm] = proj.m

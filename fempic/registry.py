@@ -28,3 +28,12 @@ def split_spec(spec, coeffs, attrs=()):
         name, table = spec, {}
     table.update(coeffs)
     return name, table
+
+
+def register_in(table, name):
+    """Class decorator: table[name] = cls and cls.name = name (a family's selection table)."""
+    def deco(cls):
+        cls.name = name
+        table[name] = cls
+        return cls
+    return deco

@@ -43,7 +43,7 @@ from typing import Dict, Mapping
 
 import numpy as np
 
-from fempic.registry import split_spec
+from fempic.registry import register_in, split_spec
 
 __all__ = [
     "STRESS_MODELS", "PACKING_MODELS", "HarrisCrighton", "make_stress", "ImplicitPacking",
@@ -58,12 +58,7 @@ __all__ = [
 STRESS_MODELS: Dict[str, type] = {}
 
 
-def _register(table, name):
-    def deco(cls):
-        cls.name = name
-        table[name] = cls
-        return cls
-    return deco
+_register = register_in
 
 
 def _number(key, value, lo=None, hi=None, lo_open=True, hi_open=True):
@@ -429,15 +424,7 @@ class ImplicitPacking(_PackingBase):
         if petsc_options:
             opts.update(petsc_options)
         self.petsc_options = opts
-        self._ksp = PETSc.KSP().create(self._comm)
-        prefix = f"fempic_packing_{id(self)}_"
-        self._ksp.setOptionsPrefix(prefix)
-        popt = PETSc.Options()
-        for k, val in opts.items():
-            popt[prefix + k] = val
-        self._ksp.setFromOptions()
-        for k in opts:
-            del popt[prefix + k]
+        self._ksp = compat.ksp(self._comm, f"fempic_packing_{id(self)}_", opts)
 
         # phi = 0 on open boundaries: owned local dof indices, and their global rows
         self._open = np.zeros(0, dtype=np.int32) if open_dofs is None else \
