@@ -11,7 +11,7 @@ Effect names (interfaces.md): parameter mis-sets use the case key's last part an
 value, `eps_cp=0.62`, `p_s=8`, `beta=4`, `r_n=0.5`, `r_t=0.5`, `diameter=9e-5`.  Physics
 extensions switch a term of the solver on with its parameter: `side_wall_friction=MU_W`
 (walls.mu_w, fempic.friction) and `frictional_stress=PHI_F` (the Coulomb shear stress of the
-bed with internal friction angle PHI_F in degrees: frictional.model = "schaeffer",
+bed with internal friction angle PHI_F in degrees: frictional.model = "coulomb",
 frictional.angle_deg, fempic.frictional).
 """
 from __future__ import annotations
@@ -30,7 +30,7 @@ PARAMETER_EFFECTS = {"eps_cp": "particles.eps_cp", "p_s": "stress.p_s", "beta": 
 PHYSICS_EFFECTS = {"side_wall_friction": "walls.mu_w",
                    "frictional_stress": "frictional.angle_deg"}
 #: what switches a physics extension on, besides its parameter (a model selection)
-_SWITCH_ON = {"frictional_stress": {"frictional.model": "schaeffer"}}
+_SWITCH_ON = {"frictional_stress": {"frictional.model": "coulomb"}}
 EFFECTS = {**PARAMETER_EFFECTS, **PHYSICS_EFFECTS}
 
 

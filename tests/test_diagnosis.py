@@ -56,7 +56,7 @@ def test_effects_map_to_case_keys_and_unknown_ones_are_refused():
     c3 = diagnosis.apply_effects(case, {"side_wall_friction": 0.3})
     assert c3.walls.coeffs["mu_w"] == 0.3 and case.walls.coeffs["mu_w"] == 0.0
     c4 = diagnosis.apply_effects(case, {"frictional_stress": 30.0})
-    assert c4.frictional.model == "schaeffer" and c4.frictional.coeffs["angle_deg"] == 30.0
+    assert c4.frictional.model == "coulomb" and c4.frictional.coeffs["angle_deg"] == 30.0
     assert case.frictional.model == "none"
     assert diagnosis.apply_effects(case, {"frictional_stress": 0}).frictional.model == "none"
     with pytest.raises(CaseError, match="frictional.angle_deg"):
