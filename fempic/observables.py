@@ -311,7 +311,9 @@ def zones(field, obstacle, v_far, eps_bulk=None, v_frac=0.05, masks=False):
     """The three zones of the time-averaged field around the obstacle (the paper's Fig. 5).
 
     stagnant: above the obstacle centre, the connected region touching the obstacle with
-    |v_p| < v_frac v_far; its area and height above the obstacle's top.  slip-shear: in the row
+    |v_p| < v_frac v_far; its area and height above the obstacle's top; and v_min, the slowest
+    cell bordering the obstacle above its centre (v_min_frac = v_min / |v_far|), how near the
+    cap comes to rest.  slip-shear: in the row
     nearest the obstacle's mid-height, the run of cells outward from each side where
     |vy| > v_far; its width (sides averaged).  separation: below the centre, the connected region
     touching the obstacle with eps_p < eps_bulk/2 OR |v_p| < v_frac v_far (the union is the zone;
@@ -330,6 +332,10 @@ def zones(field, obstacle, v_far, eps_bulk=None, v_frac=0.05, masks=False):
     eps = np.asarray(field["eps_p"], float)
     eps_bulk = float(np.median(eps[~solid & (eps > 0)])) if eps_bulk is None else eps_bulk
     stag = _touching(slow & ~solid, solid, Y > yc)
+    # how close the cap comes to rest: the slowest cell bordering the obstacle above its centre
+    rim = ndimage.binary_dilation(solid, structure=np.ones((3, 3))) & ~solid & (Y > yc)
+    rim_speed = speed[rim & np.isfinite(speed)]
+    v_cap = float(rim_speed.min()) if rim_speed.size else float("nan")
     sep_eps = _touching((eps < eps_bulk / 2) & ~solid, solid, Y < yc)
     sep_v = _touching(slow & ~solid, solid, Y < yc)
     sep = _touching(((eps < eps_bulk / 2) | slow) & ~solid, solid, Y < yc)
@@ -344,7 +350,8 @@ def zones(field, obstacle, v_far, eps_bulk=None, v_frac=0.05, masks=False):
     area = lambda m: float(m.sum() * dx * dy)                       # noqa: E731
     height = float(max((Y[stag] + dy / 2).max() - (yc + hh), 0.0)) if stag.any() else 0.0
     length = float(max(yc - hh - (Y[sep] - dy / 2).min(), 0.0)) if sep.any() else 0.0
-    out = dict(stagnant=dict(area=area(stag), height=height),
+    out = dict(stagnant=dict(area=area(stag), height=height, v_min=v_cap,
+                             v_min_frac=v_cap / abs(v_far) if v_far else float("nan")),
                slip_shear=dict(width=float(np.mean(widths)), width_left=widths[0],
                                width_right=widths[1], y=float(field["y"][row])),
                separation=dict(area=area(sep), area_eps=area(sep_eps), area_v=area(sep_v),

@@ -39,7 +39,7 @@ from fempic.case import Case, CaseError, apply_overrides, case_to_toml, get_valu
 
 #: columns of sweep.csv after `value`
 SWEEP_COLUMNS = ("m_dot", "m_dot_err", "k", "v_peak", "v_far", "stagnant_area",
-                 "stagnant_height", "slip_width", "separation_area", "separation_length",
+                 "stagnant_height", "cap_v_frac", "slip_width", "separation_area", "separation_length",
                  "quasi_steady", "t_start", "lost_kg", "parcels", "wall_time_s", "run_dir")
 
 
@@ -67,7 +67,8 @@ def read_profile(run_dir, y) -> tuple[np.ndarray, np.ndarray]:
 def run_summary(summary: Mapping[str, Any], profile=None, run_dir=None) -> dict:
     """The figures a study needs from one run's summary dict (summary.json of fempic.run).
 
-    Returns {m_dot, m_dot_err, k, v_peak, v_far, stagnant_area, stagnant_height, slip_width,
+    Returns {m_dot, m_dot_err, k, v_peak, v_far, stagnant_area, stagnant_height, cap_v_frac
+    (the cap's slowest rim cell / v_far), slip_width,
     separation_area, separation_length, quasi_steady, t_start, lost_kg, parcels, wall_time_s,
     run_dir, profile_x, profile_vy}; a missing zone gives NaN.
     """
@@ -82,7 +83,7 @@ def run_summary(summary: Mapping[str, Any], profile=None, run_dir=None) -> dict:
         m_dot=num(summary.get("mass_flux")), m_dot_err=num(summary.get("mass_flux_err")),
         k=num(summary.get("k")), v_peak=num(kd.get("v_peak")), v_far=num(kd.get("v_far")),
         stagnant_area=num(st.get("area")), stagnant_height=num(st.get("height")),
-        slip_width=num(sl.get("width")), separation_area=num(se.get("area")),
+        cap_v_frac=num(st.get("v_min_frac")), slip_width=num(sl.get("width")), separation_area=num(se.get("area")),
         separation_length=num(se.get("length")), quasi_steady=bool(qs.get("reached", False)),
         t_start=num(qs.get("t_start_used")),
         lost_kg=num((summary.get("mass_balance") or {}).get("lost")),
@@ -527,7 +528,8 @@ def format_summary(summary: Mapping, out=None) -> str:
     if z.get("stagnant") is not None:
         s, sl, se = z["stagnant"], z["slip_shear"], z["separation"]
         lines += [f"stagnant zone above: area {s['area'] * 1e6:.3g} mm^2, height "
-                  f"{s['height'] * 1e3:.3g} mm",
+                  f"{s['height'] * 1e3:.3g} mm (slowest cell on the obstacle's top: "
+                  f"{100 * s.get('v_min_frac', float('nan')):.3g} % of v_far)",
                   f"slip-shear zone beside: width {sl['width'] * 1e3:.3g} mm",
                   f"separation zone below: area {se['area'] * 1e6:.3g} mm^2, length "
                   f"{se['length'] * 1e3:.3g} mm ({se['criterion']})"]

@@ -132,6 +132,8 @@ def test_zones_on_synthetic_field():
     # the apex is a point: no cell centre (at x = +-cell/2) is inside within h/(2a) cell = 0.75
     # cell of it, and the top is read at cell edges (one cell): 2 cells
     assert z["stagnant"]["height"] == pytest.approx(h - R, abs=2 * cell)
+    # the triangle rests on the cylinder: the slowest rim cell above is at rest
+    assert z["stagnant"]["v_min"] == 0.0 and z["stagnant"]["v_min_frac"] == 0.0
     assert z["slip_shear"]["width"] == pytest.approx(0.006, abs=cell)
     sep_area = 0.016 * 0.025 - under_circle(0.008)
     assert abs(z["separation"]["area_eps"] - sep_area) < np.sqrt(2) * 2 * (0.016 + 0.025) * cell
