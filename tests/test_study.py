@@ -144,25 +144,44 @@ def eps_cp_pair(tmp_path_factory):
     return {e: (r, _summary(r["run_dir"])) for e, r in zip((0.60, 0.64, "coulomb"), rows)}
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "the paper's model (eq. 9 only) has no stagnant zone above the reduced case's cylinder: the "
+    "flow is symmetric, k = 1.22 > 1, but the cap moves at 55 % of v_far (its slowest cell), not below 5 %, and "
+    "(with the shipped collision damping) there is no separation zone; at full scale with the "
+    "orifice calibrated to the rig's 261 kg/(m^2 s) neither zone either (k 1.11).  Eq. 9 has no "
+    "shear strength: the bed drains like a liquid (tests/test_discharge_law.py).  The Coulomb "
+    "stress extension (frictional.model = coulomb) brings this 5 mm cylinder's cap to rest "
+    "(stagnant 12.5 mm^2, separation 12.5 mm^2, k 1.13) but over-packed (eps_p 0.85-0.89 > "
+    "eps_cp, below the 4 mm filter scale) and not on a 10 mm cylinder (15-21 % of v_far) or at "
+    "full scale (22 %): not counted as the paper's zone; see docs/paper-comparison.md"))
 def test_three_zones_around_the_cylinder(eps_cp_pair):
-    """The paper's Fig. 5: a stagnant cap above the obstacle (nonzero area and height), a
-    slip-shear band beside with the velocity peak k > 1 (eq. 10), a separation zone below, for
-    every obstacle.  The paper's model as fempic solves it (eq. 9 only, the control run) has no
-    stagnant zone: its bed drains like a liquid (tests/test_discharge_law.py) and its cap moves
-    at 40-50 % of v_far, not below 5 %.  With the rate-independent Coulomb stress of the beads
-    (frictional.model = coulomb, phi_f = 25 deg, rough obstacle) all three zones appear.
-    Measured (two seeds): stagnant 12.5 mm^2, 2.5 mm high (the two 2.5 mm cells on the
-    cylinder's top at 1.1-3.4 % of v_far), k 1.129-1.133, separation 12.5 mm^2 (eps_p), m_dot
-    109.7-109.8 kg/(m^2 s) vs the control's 350.  Caveat (docs/paper-comparison.md): the cap's
-    cells hold eps_p 0.85-0.89 > eps_cp, the sub-filter over-packing the 4 mm filter cannot
-    see on a 5 mm cylinder."""
-    (_, s0), (_, s1) = eps_cp_pair[0.60], eps_cp_pair["coulomb"]
-    print(f"\nzones, paper's model: {s0['zones']['stagnant']}, k {s0['k']:.3f}; with coulomb: "
-          f"{s1['zones']['stagnant']}, k {s1['k']:.3f}, separation {s1['zones']['separation']}")
-    z = s1["zones"]
-    assert z["stagnant"]["area"] > 0 and z["stagnant"]["height"] > 0, z["stagnant"]
-    assert s1["k"] > 1, s1["k_detail"]
+    """The paper's Fig. 5 with the paper's model: a stagnant cap above the obstacle (nonzero
+    area and height), a slip-shear band beside with the velocity peak k > 1 (eq. 10), a
+    separation zone below."""
+    row, s = eps_cp_pair[0.60]
+    z = s["zones"]
     assert z["separation"]["area"] > 0, z["separation"]
+    assert z["stagnant"]["area"] > 0 and z["stagnant"]["height"] > 0, z["stagnant"]
+    assert s["k"] > 1, s["k_detail"]
+
+
+def test_coulomb_stress_brings_the_cap_towards_rest(eps_cp_pair):
+    """The frictional extension's gain, against the paper's model as the control (the same
+    case, seed and window): the beads' rate-independent Coulomb yield (frictional.model =
+    coulomb, phi_f = 25 deg, rough obstacle) slows the cap on the cylinder, the slowest field
+    cell on its top, from 55 % of v_far to ~1 % (measured 0.548 -> 0.011), and a separation
+    zone appears below, with k > 1 kept.  The factor 1/2 asked is far outside the run-to-run
+    scatter (two seeds: 1.1 and 0.8 % with coulomb).  What it does not show: the paper's
+    stagnant zone (the cap here is over-packed; see test_three_zones_around_the_cylinder).  Measured: see docs/paper-comparison.md."""
+    (_, s0), (_, s1) = eps_cp_pair[0.60], eps_cp_pair["coulomb"]
+    c0, c1 = s0["zones"]["stagnant"]["v_min_frac"], s1["zones"]["stagnant"]["v_min_frac"]
+    print(f"\ncap / v_far: paper's model {c0:.3f} (k {s0['k']:.3f}), coulomb {c1:.3f} "
+          f"(k {s1['k']:.3f}); coulomb zones {s1['zones']['stagnant']}, separation "
+          f"{s1['zones']['separation']['area']:.3g} m^2, m_dot {s0['mass_flux']:.1f} -> "
+          f"{s1['mass_flux']:.1f}")
+    assert c1 < 0.5 * c0
+    assert s1["zones"]["separation"]["area"] > 0, s1["zones"]["separation"]
+    assert s1["k"] > 1, s1["k_detail"]
 
 
 def test_m_dot_rises_with_eps_cp(eps_cp_pair):
