@@ -16,7 +16,10 @@ reaches sin(phi_f) times the normal stress.  Selected by ``frictional.model``:
   D(u) = sym(grad u) of the mass-averaged particle velocity u, I_2D = dev(D):dev(D) / 2 its
   second invariant (``dev`` in the mesh's dimension).  Where it shears, |sigma_f| =
   sin(phi_f) phi: the Coulomb (Drucker-Prager) yield stress; below yield the material creeps
-  with strain rates below the regularisation rate gamma_0 (``frictional.gamma_0``).
+  with strain rates below the regularisation rate gamma_0 (``frictional.gamma_0``);
+- ``"coulomb"``: the same stress in its rate-independent limit gamma_0 -> 0, solved exactly
+  (:class:`CoulombPlastic`, eqs C1, C2: augmented-Lagrangian iterations): a region whose
+  stress stays below yield is rigid, without creep.
 
 Time integration (fempic.simulation step 3, on the predicted velocity v* before the move):
 the parcels' momentum is deposited on P1, with the weights w_p = m_p (1 + D_p dt) that the
@@ -31,6 +34,8 @@ weakly with a lumped mass: (rho_w,i m_i / dt) u_i + sum_j A_ij u_j = j_w,i m_i /
 form int 2 mu_f dev(D(u)) : D(w) dx.  Boundaries named in ``frictional.no_slip`` are rough
 (u = 0: the beads there rest on the surface); elsewhere the traction is free.  Each parcel
 gets the FLIP increment v*_p += u(x_p) - u_hat(x_p), u_hat = j_w / rho_w.
+
+(The coulomb model solves the same balance with the plastic stress in place of 2 mu_f dev D.)
 
 Properties (tests/test_frictional.py): a rigid motion is untouched (D = 0); without rough
 boundaries sum_p w_p dv_p = sum_i m_i rho_w,i (u - u_hat)_i = -sum_ij A_ij u_j = 0, since
@@ -106,6 +111,10 @@ class _FrictionBase:
         self._m = np.empty(proj.n_local)
         self._m[self.perm] = proj.m
 
+    def reset(self):
+        """Forget the state carried between steps (a new set of parcels)."""
+        self.u.x.array[:] = 0.0
+
     def _operator(self, a_form, rho_f, dt):
         """Assemble a_form (with the rough boundaries) plus the lumped mass rho_f m / dt."""
         self._A = compat.assemble_matrix(a_form, self.bcs, self._A)
@@ -167,6 +176,11 @@ class SchaefferFriction(_FrictionBase):
         self.mu_f = self._viscosity(self.u_prev)
         self._a = compat.form(2.0 * self.mu_f * ufl.inner(ufl.dev(ufl.sym(ufl.grad(u))),
                                                           ufl.sym(ufl.grad(w))) * self._dx)
+
+    def reset(self):
+        """Forget the lagged velocity (mu_f of the next step from a resting bed)."""
+        super().reset()
+        self.u_prev.x.array[:] = 0.0
 
     def _viscosity(self, u):
         """mu_f of (S1) as a UFL expression of the velocity u and the pressure self.p."""
@@ -240,6 +254,7 @@ class CoulombPlastic(_FrictionBase):
 
     def reset(self):
         """Forget the warm start (gamma = lambda = 0): the next step starts stress-free."""
+        super().reset()
         self.gamma.x.array[:] = 0.0
         self.lam.x.array[:] = 0.0
 

@@ -22,9 +22,10 @@ One step, dt, in the order the data flows (paper eqs 1-9):
    Optional model extension (``walls.mu_w`` > 0, fempic.friction): Coulomb friction against
    the front and back walls of the quasi-2D gap acts on v* here, before the move, with the
    previous step's granular pressure phi, so that a parcel it holds does not move;
-   Optional model extension (``frictional.model = "schaeffer"``, fempic.frictional): the
-   Coulomb shear stress of the dense bed, sin(phi_f) phi at yield, one implicit vector solve
-   on P1 for the mass-averaged particle velocity; its FLIP increment acts on v* here;
+   Optional model extension (``frictional.model = "schaeffer"`` or ``"coulomb"``,
+   fempic.frictional): the Coulomb shear stress of the dense bed, sin(phi_f) phi at yield,
+   implicit vector solves on P1 for the mass-averaged particle velocity (regularised: one;
+   rate independent: augmented-Lagrangian iterations); its FLIP increment acts on v* here;
 4. **move and walls**: x* = x + dt v*, reflections with r_n, r_t, exits counted, migration;
 5. **feed**: the silo tops up the feed band, with no more parcels than have left;
 6. **packing** (eq 9's gradient, implicit): the predicted, filtered eps* is projected, the
@@ -224,6 +225,8 @@ class Simulation:
         self.discharge = Discharge(self.area)
         self.fed = 0
         self.phi = None
+        if self.frictional is not None:
+            self.frictional.reset()
         n = self._inject(np.asarray(x, float).reshape(-1, self.gdim),
                          np.asarray(v, float).reshape(-1, self.gdim), count_unclaimed_as_outside)
         self.deposit_eps()
