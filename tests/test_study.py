@@ -152,8 +152,9 @@ def eps_cp_pair(tmp_path_factory):
     "shear strength: the bed drains like a liquid (tests/test_discharge_law.py).  The Coulomb "
     "stress extension (frictional.model = coulomb) brings this 5 mm cylinder's cap to rest "
     "(stagnant 12.5 mm^2, separation 12.5 mm^2, k 1.13) but over-packed (eps_p 0.85-0.89 > "
-    "eps_cp, below the 4 mm filter scale) and not on a 10 mm cylinder (15-21 % of v_far) or at "
-    "full scale (22 %): not counted as the paper's zone; see docs/paper-comparison.md"))
+    "eps_cp) and not on a 10 mm cylinder (15-21 % of v_far); at full scale near the rig's flux "
+    "(275 kg/(m^2 s)) its cap moves at 6.9 % of v_far and k falls to 0.955: not counted as the "
+    "paper's zones; see docs/paper-comparison.md"))
 def test_three_zones_around_the_cylinder(eps_cp_pair):
     """The paper's Fig. 5 with the paper's model: a stagnant cap above the obstacle (nonzero
     area and height), a slip-shear band beside with the velocity peak k > 1 (eq. 10), a
