@@ -147,6 +147,16 @@ class CoeffSpec:
         return value
 
 
+#: the coefficients both frictional-stress models read (fempic.frictional)
+_FRICTION_ANGLE = CoeffSpec(default=25.0, lo=0.0, hi=90.0, lo_open=True, hi_open=True,
+                            unit="degree",
+                            doc="angle of internal friction phi_f of the beads (Coulomb yield "
+                                "sin(phi_f) tau_p; fempic.frictional)")
+_NO_SLIP = CoeffSpec(kind="str", default="obstacle",
+                     choices=("obstacle", "walls", "obstacle+walls", "none"),
+                     doc="rough boundaries (u = 0 for the frictional solve): "
+                         "obstacle | walls | obstacle+walls | none")
+
 #: family section -> model name -> coefficient name -> spec.  The model names are the values
 #: ``<section>.model`` accepts; the coefficients are the extra keys that model reads.
 MODEL_COEFFS: dict[str, dict[str, dict[str, CoeffSpec]]] = {
@@ -181,26 +191,13 @@ MODEL_COEFFS: dict[str, dict[str, dict[str, CoeffSpec]]] = {
     "frictional": {
         "none": {},
         "schaeffer": {
-            "angle_deg": CoeffSpec(default=25.0, lo=0.0, hi=90.0, lo_open=True, hi_open=True,
-                                   unit="degree",
-                                   doc="angle of internal friction phi_f of the beads "
-                                       "(Coulomb yield sin(phi_f) tau_p; fempic.frictional)"),
+            "angle_deg": _FRICTION_ANGLE, "no_slip": _NO_SLIP,
             "gamma_0": CoeffSpec(default=0.1, lo=0.0, lo_open=True, unit="1/s",
                                  doc="regularisation strain rate: below yield the bed creeps "
                                      "at strain rates < gamma_0"),
-            "no_slip": CoeffSpec(kind="str", default="obstacle",
-                                 choices=("obstacle", "walls", "obstacle+walls", "none"),
-                                 doc="rough boundaries (u = 0 for the frictional solve): "
-                                     "obstacle | walls | obstacle+walls | none"),
         },
         "coulomb": {
-            "angle_deg": CoeffSpec(default=25.0, lo=0.0, hi=90.0, lo_open=True, hi_open=True,
-                                   unit="degree",
-                                   doc="angle of internal friction phi_f (yield sin(phi_f) "
-                                       "tau_p, rate independent; fempic.frictional)"),
-            "no_slip": CoeffSpec(kind="str", default="obstacle",
-                                 choices=("obstacle", "walls", "obstacle+walls", "none"),
-                                 doc="rough boundaries (u = 0 for the frictional solve)"),
+            "angle_deg": _FRICTION_ANGLE, "no_slip": _NO_SLIP,
             "max_it": CoeffSpec(kind="int", default=30, lo=1,
                                 doc="augmented-Lagrangian iterations per step, at most"),
             "tol": CoeffSpec(default=1e-3, lo=0.0, hi=1.0, lo_open=True, hi_open=True,

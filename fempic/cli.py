@@ -131,7 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p, out=False)
     p.add_argument("--effect", dest="effect", action="append", default=[],
                    metavar="NAME=VALUE", help="an effect and its true value, e.g. eps_cp=0.62, "
-                   "side_wall_friction=0.3, frictional_stress=25; repeatable (none: the case as it is)")
+                   "side_wall_friction=0.3, frictional_stress=25; repeatable (none: the case as "
+                   "it is)")
     p.add_argument("--noise", type=float, default=0.0, metavar="REL",
                    help="relative noise of the sampled velocities (default 0)")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="noise seed (default 0)")

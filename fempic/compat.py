@@ -6,6 +6,8 @@ version-specific API directly.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import dolfinx
 import dolfinx.fem
@@ -39,7 +41,6 @@ def tensor_space(mesh, degree=0, family="DG"):
 
 def cell_volumes(mesh):
     """Volume (area in 2D) of each local cell, owned then ghosts (simplices)."""
-    import math
     x = mesh.geometry.x[:, :mesh.geometry.dim]
     nodes = geometry_dofs(mesh)[:, :mesh.topology.dim + 1]
     e = x[nodes[:, 1:]] - x[nodes[:, :1]]

@@ -77,6 +77,7 @@ class _FrictionBase:
     mass, the KSP, and the parcel side (deposit, solve, FLIP increment)."""
 
     active = True
+    iterations = 1            # linear solves in the last step
 
     def __init__(self, proj, facet_tags, tags, interp, angle_deg, no_slip, petsc_options):
         if not (isinstance(angle_deg, (int, float)) and 0.0 < angle_deg < 90.0):
@@ -245,12 +246,9 @@ class CoulombPlastic(_FrictionBase):
         self._a = compat.form(2.0 * self._r * ufl.inner(ufl.dev(ufl.sym(ufl.grad(u))), Dw)
                               * self._dx)
         self._L = compat.form(2.0 * ufl.inner(self._r * self.gamma - self.lam, Dw) * self._dx)
-        n_cells = mesh.comm.allreduce(mesh.topology.index_map(mesh.topology.dim).size_local)
-        self.h = (proj.total_m / n_cells) ** (1.0 / gd)
-        imap = mesh.topology.index_map(mesh.topology.dim)
-        self._n_own = imap.size_local
+        self._n_own = mesh.topology.index_map(mesh.topology.dim).size_local
+        self.h = (proj.total_m / mesh.comm.allreduce(self._n_own)) ** (1.0 / gd)
         self._vol = compat.cell_volumes(mesh)[:self._n_own]
-        self.iterations = 0
 
     def reset(self):
         """Forget the warm start (gamma = lambda = 0): the next step starts stress-free."""
@@ -258,17 +256,21 @@ class CoulombPlastic(_FrictionBase):
         self.gamma.x.array[:] = 0.0
         self.lam.x.array[:] = 0.0
 
-    def _norm(self, t):
-        a = t.reshape(-1, self.gdim, self.gdim)[:self._n_own]
+    @staticmethod
+    def _norm(a):
+        """|A| = sqrt(2 A:A) per cell of a (n, gdim, gdim) array."""
         return np.sqrt(2.0 * np.einsum("cij,cij->c", a, a))
+
+    def _l2_sq(self, a):
+        """int |A|^2 dx over the owned cells, summed over ranks."""
+        return self.mesh.comm.allreduce(float(self._vol @ self._norm(a[:self._n_own]) ** 2))
 
     def solve(self, rho_w, j_w, p, dt):
         """u of (C1) from nodal rho_w, j_w and the frictional pressure p; returns (u, u_hat)."""
         rho_f, jw = self._inputs(rho_w, j_w, p)
         comm = self.mesh.comm
         r = comm.allreduce(float(np.max(rho_f, initial=0.0)), op=MPI.MAX) * self.h ** 2 / dt
-        if r != float(self._r.value):       # lambda / r is what carries over between steps
-            self._r.value = r
+        self._r.value = r
         self._operator(self._a, rho_f, dt)
         self._tau.interpolate(self._e_tau)
         tau = self._tau.x.array
@@ -279,20 +281,17 @@ class CoulombPlastic(_FrictionBase):
             compat.assemble_vector(self._L, b)
             compat.ghost_update_add(b)
             with b.localForm() as loc:
-                loc.array[:] += base.ravel()[:loc.array.size]
+                loc.array[:] += base.ravel()
             self._linear_solve(b)
             self._devD.interpolate(self._e_devD)
             D = self._devD.x.array.reshape(-1, gd, gd)
             xi = D + self.lam.x.array.reshape(-1, gd, gd) / r
-            nxi = np.sqrt(2.0 * np.einsum("cij,cij->c", xi, xi))
-            shrink = np.maximum(0.0, 1.0 - tau / np.maximum(r * nxi, 1e-300))
+            shrink = np.maximum(0.0, 1.0 - tau / np.maximum(r * self._norm(xi), 1e-300))
             g = shrink[:, None, None] * xi
             res = D - g
             self.gamma.x.array[:] = g.ravel()
             self.lam.x.array[:] += r * res.ravel()
-            num = comm.allreduce(float(self._vol @ self._norm(res.ravel()) ** 2))
-            den = comm.allreduce(float(self._vol @ self._norm(D.ravel()) ** 2))
-            if num <= self.tol ** 2 * max(den, 1e-300):
+            if self._l2_sq(res) <= self.tol ** 2 * max(self._l2_sq(D), 1e-300):
                 break
         self.iterations = it
         return self.u, jw / rho_f[:, None]

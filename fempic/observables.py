@@ -314,9 +314,10 @@ def zones(field, obstacle, v_far, eps_bulk=None, v_frac=0.05, masks=False):
     |v_p| < v_frac v_far; its area and height above the obstacle's top; and v_min, the slowest
     cell bordering the obstacle above its centre (v_min_frac = v_min / |v_far|), how near the
     cap comes to rest.  slip-shear: in the row nearest the obstacle's mid-height, the run of
-    cells outward from each side where |vy| > v_far; its width (sides averaged).  separation: below the centre, the connected region
-    touching the obstacle with eps_p < eps_bulk/2 OR |v_p| < v_frac v_far (the union is the zone;
-    each criterion's area is reported too); area and length below the obstacle's bottom.
+    cells outward from each side where |vy| > v_far; its width (sides averaged).  separation:
+    below the centre, the connected region touching the obstacle with eps_p < eps_bulk/2 OR
+    |v_p| < v_frac v_far (the union is the zone; each criterion's area is reported too); area
+    and length below the obstacle's bottom.
     eps_bulk default: the median eps_p of the cells outside the obstacle that held parcels.
     masks=True adds "masks": {stagnant, separation} boolean (ny, nx) arrays (for plots).
     """

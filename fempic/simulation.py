@@ -296,6 +296,7 @@ class Simulation:
         slip = np.linalg.norm(vg - p.v, axis=1)
         D = self.drag(1.0 - eps_p, slip, p.d, gas.density, gas.viscosity, p.rho, par.eps_cp)
         p.extra["D"] = D
+        m = p.mass()
         a_other = self.g_eff[None, :] - gradp / p.rho[:, None]
         v_star = (p.v + dt * (D[:, None] * vg + a_other)) / (1.0 + D * dt)[:, None]
         if self.damping.active:
@@ -303,14 +304,13 @@ class Simulation:
             v_star = self.damping.apply(v_star, v_bar, dt, eps_p=eps_p, u_sqr=u_sqr)
         if self.frictional is not None:
             phi = (self.stress.tau(self.eps_p.x.array) if self.phi is None else self.phi)
-            v_star = self.frictional.apply(v_star, p, lam, p.mass() * (1.0 + D * dt), phi, dt)
-            self.stats["frictional_iterations"] += getattr(self.frictional, "iterations", 1)
+            v_star = self.frictional.apply(v_star, p, lam, m * (1.0 + D * dt), phi, dt)
+            self.stats["frictional_iterations"] += self.frictional.iterations
         if self.friction is not None:
             tau_p = (self.stress.tau(eps_p) if self.phi is None
                      else self.interp.value(self.phi, p.cell, lam))
             v_star = self.friction.apply(v_star, tau_p, eps_p, p.rho, D, dt)
         # what the parcels received from the gas this step, deposited where they were
-        m = p.mass()
         beta = self.proj.deposit(m * D, p, lam=lam, filtered=self.filtered)
         # the gas feels -beta v_g + (beta v_p): drag implicit in the gas too
         f_p = self.proj.deposit((m * D)[:, None] * v_star, p, lam=lam, filtered=self.filtered)

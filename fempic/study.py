@@ -39,7 +39,8 @@ from fempic.case import Case, CaseError, apply_overrides, case_to_toml, get_valu
 
 #: columns of sweep.csv after `value`
 SWEEP_COLUMNS = ("m_dot", "m_dot_err", "k", "v_peak", "v_far", "stagnant_area",
-                 "stagnant_height", "cap_v_frac", "slip_width", "separation_area", "separation_length",
+                 "stagnant_height", "cap_v_frac", "slip_width", "separation_area",
+                 "separation_length",
                  "quasi_steady", "t_start", "lost_kg", "parcels", "wall_time_s", "run_dir")
 
 
@@ -83,7 +84,8 @@ def run_summary(summary: Mapping[str, Any], profile=None, run_dir=None) -> dict:
         m_dot=num(summary.get("mass_flux")), m_dot_err=num(summary.get("mass_flux_err")),
         k=num(summary.get("k")), v_peak=num(kd.get("v_peak")), v_far=num(kd.get("v_far")),
         stagnant_area=num(st.get("area")), stagnant_height=num(st.get("height")),
-        cap_v_frac=num(st.get("v_min_frac")), slip_width=num(sl.get("width")), separation_area=num(se.get("area")),
+        cap_v_frac=num(st.get("v_min_frac")), slip_width=num(sl.get("width")),
+        separation_area=num(se.get("area")),
         separation_length=num(se.get("length")), quasi_steady=bool(qs.get("reached", False)),
         t_start=num(qs.get("t_start_used")),
         lost_kg=num((summary.get("mass_balance") or {}).get("lost")),

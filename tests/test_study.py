@@ -146,7 +146,8 @@ def eps_cp_pair(tmp_path_factory):
 
 @pytest.mark.xfail(strict=True, reason=(
     "the paper's model (eq. 9 only) has no stagnant zone above the reduced case's cylinder: the "
-    "flow is symmetric, k = 1.22 > 1, but the cap moves at 55 % of v_far (its slowest cell), not below 5 %, and "
+    "flow is symmetric, k = 1.22 > 1, but the cap moves at 55 % of v_far (its slowest cell), "
+    "not below 5 %, and "
     "(with the shipped collision damping) there is no separation zone; at full scale with the "
     "orifice calibrated to the rig's 261 kg/(m^2 s) neither zone either (k 1.11).  Eq. 9 has no "
     "shear strength: the bed drains like a liquid (tests/test_discharge_law.py).  The Coulomb "
@@ -173,7 +174,8 @@ def test_coulomb_stress_brings_the_cap_towards_rest(eps_cp_pair):
     cell on its top, from 55 % of v_far to ~1 % (measured 0.548 -> 0.011), and a separation
     zone appears below, with k > 1 kept.  The factor 1/2 asked is far outside the run-to-run
     scatter (two seeds: 1.1 and 0.8 % with coulomb).  What it does not show: the paper's
-    stagnant zone (the cap here is over-packed; see test_three_zones_around_the_cylinder).  Measured: see docs/paper-comparison.md."""
+    stagnant zone (the cap here is over-packed; see test_three_zones_around_the_cylinder).
+    Measured: see docs/paper-comparison.md."""
     (_, s0), (_, s1) = eps_cp_pair[0.60], eps_cp_pair["coulomb"]
     c0, c1 = s0["zones"]["stagnant"]["v_min_frac"], s1["zones"]["stagnant"]["v_min_frac"]
     print(f"\ncap / v_far: paper's model {c0:.3f} (k {s0['k']:.3f}), coulomb {c1:.3f} "
