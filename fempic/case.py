@@ -157,6 +157,12 @@ _NO_SLIP = CoeffSpec(kind="str", default="obstacle",
                      doc="rough boundaries (u = 0 for the frictional solve): "
                          "obstacle | walls | obstacle+walls | none")
 
+#: the packing's sub-filter excess (fempic.stress, "Sub-filter excess"); 0 = off
+_EPS_SUB = CoeffSpec(default=0.0, lo=0.0, hi=1.0, hi_open=True, unit="-",
+                     doc="the packing also sees the unfiltered deposit's excess above this "
+                         "eps_p: eps* = F(eps) + max(0, eps_raw - eps_sub); 0 = off")
+
+
 #: family section -> model name -> coefficient name -> spec.  The model names are the values
 #: ``<section>.model`` accepts; the coefficients are the extra keys that model reads.
 MODEL_COEFFS: dict[str, dict[str, dict[str, CoeffSpec]]] = {
@@ -166,7 +172,7 @@ MODEL_COEFFS: dict[str, dict[str, dict[str, CoeffSpec]]] = {
                                                          "distributor (upward > 0)")}},
     "drag": {"wenyu_ergun": {}, "wenyu": {}, "ergun": {}},
     "stress": {"harris_crighton": {}},
-    "packing": {"implicit": {}, "explicit": {}},
+    "packing": {"implicit": {"eps_sub": _EPS_SUB}, "explicit": {"eps_sub": _EPS_SUB}},
     "damping": {
         "none": {},
         "relaxation": {

@@ -30,7 +30,7 @@ PARAMETER_EFFECTS = {"eps_cp": "particles.eps_cp", "p_s": "stress.p_s", "beta": 
 PHYSICS_EFFECTS = {"side_wall_friction": "walls.mu_w",
                    "frictional_stress": "frictional.angle_deg"}
 #: what switches a physics extension on, besides its parameter (a model selection)
-_SWITCH_ON = {"frictional_stress": {"frictional.model": "coulomb"}}
+_SWITCH_ON = {"frictional_stress": {"frictional.model": "coulomb", "packing.eps_sub": 0.8}}
 EFFECTS = {**PARAMETER_EFFECTS, **PHYSICS_EFFECTS}
 
 

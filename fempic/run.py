@@ -46,9 +46,15 @@ class Observer:
         self.field = obs.FieldSampler((-geo.width / 2, geo.width / 2), (0.0, geo.height),
                                       max(ob.bin_width, case.mesh.size), geo.depth, block=block)
         self.next_t = 0.0
+        self.packing_frames = []          # (t, max unfiltered nodal eps_p, nodes above 1)
 
     def sample(self, sim: Simulation):
-        """One camera frame: all parcels gathered on rank 0 into the samplers."""
+        """One camera frame: all parcels gathered on rank 0 into the samplers, and the
+        over-packing monitor (the unfiltered P1 deposit of eps_p, which no filter hides)."""
+        raw = sim.proj.eps_p(sim.parcels, filtered=False).x.array[:sim.proj.n_owned]
+        self.packing_frames.append((sim.t, self.comm.allreduce(float(raw.max(initial=0.0)),
+                                                                op=MPI.MAX),
+                                    self.comm.allreduce(int(np.count_nonzero(raw > 1.0)))))
         p = sim.parcels
         parts = self.comm.gather((p.x, p.v, p.volume()), root=0)
         if self.comm.rank == 0:
@@ -94,8 +100,15 @@ def summarise(sim: Simulation, observer: Observer, wall_time):
         zones = obs.zones(field, ob, k["v_far"], masks=True) if np.isfinite(k["v_far"]) else None
         # the zone masks (grids) go to the field plot, not into summary.json
         field["zone_masks"] = zones.pop("masks", None) if zones else None
+        frames = [f for f in observer.packing_frames if f[0] >= t0] or \
+            observer.packing_frames[-1:]
+        packing = dict(eps_raw_max=max((f[1] for f in frames), default=float("nan")),
+                       eps_raw_max_mean=float(np.mean([f[1] for f in frames]))
+                       if frames else float("nan"),
+                       nodes_above_1_max=max((f[2] for f in frames), default=0),
+                       frames=len(frames))
         out = dict(mass_flux=flux["mass_flux"], mass_flux_err=flux.get("mass_flux_err"),
-                   k=k["k"], k_detail=k, zones=zones,
+                   k=k["k"], k_detail=k, zones=zones, over_packing=packing,
                    quasi_steady=dict(report, t_start_used=t0, reached=bool(t_qs is not None)),
                    sampling_window=[t0, t_end], profiles=rows, field=field)
     out = comm.bcast(out, root=0)
@@ -103,7 +116,8 @@ def summarise(sim: Simulation, observer: Observer, wall_time):
     n_cells = sim.domain.mesh.topology.index_map(sim.gdim).size_global
     summary = dict(
         mass_flux=out["mass_flux"], mass_flux_err=out["mass_flux_err"], k=out["k"],
-        k_detail=out["k_detail"], zones=out["zones"], quasi_steady=out["quasi_steady"],
+        k_detail=out["k_detail"], zones=out["zones"], over_packing=out["over_packing"],
+        quasi_steady=out["quasi_steady"],
         sampling_window=out["sampling_window"],
         parcels=mb["parcels"]["inside"], cells=int(n_cells), steps=sim.nstep, time=sim.t,
         ranks=comm.size, wall_time_s=wall_time, timing=dict(sim.timing),

@@ -28,7 +28,9 @@ One step, dt, in the order the data flows (paper eqs 1-9):
    rate independent: augmented-Lagrangian iterations); its FLIP increment acts on v* here;
 4. **move and walls**: x* = x + dt v*, reflections with r_n, r_t, exits counted, migration;
 5. **feed**: the silo tops up the feed band, with no more parcels than have left;
-6. **packing** (eq 9's gradient, implicit): the predicted, filtered eps* is projected, the
+6. **packing** (eq 9's gradient, implicit): the predicted, filtered eps* is projected (with
+   ``packing.eps_sub`` > 0 plus the unfiltered deposit's excess above eps_sub, so that a clump
+   below the filter scale is seen: fempic.stress.sub_filter_target), the
    implicit granular-pressure equation (fempic.stress, phi = 0 on the open orifice) gives
    phi = tau_p(eps^{n+1}); each parcel's velocity gets du = -dt grad(phi) / ((1 + D dt) rho_p
    eps_p) and its position moves by dt du, the same du: the velocity a parcel keeps is the
@@ -324,9 +326,12 @@ class Simulation:
         self.timing["parcels"] += _time.perf_counter() - tic
         # implicit packing on the predicted volume fraction
         tic = _time.perf_counter()
-        eps_star = self.deposit_eps()
+        eps_f = self.deposit_eps()
         p = self.parcels
-        self.phi = self.packing.solve(eps_star, dt, coef=self._packing_coefficient(eps_star, beta))
+        eps_star = eps_f
+        if self.packing.eps_sub > 0.0 and self.filtered:
+            eps_star = self.packing.sub_filter_target(eps_f, self.proj.eps_p(p, filtered=False))
+        self.phi = self.packing.solve(eps_star, dt, coef=self._packing_coefficient(eps_f, beta))
         self.stats["packing_iterations"] += getattr(self.packing, "iterations", 0)
         lam = self.locator.barycentric(p.x, p.cell)
         eps_here = self.interp.value(eps_star, p.cell, lam)

@@ -30,7 +30,9 @@ Particle continuity over the step then gives eps^{n+1} = eps* - div(eps_p du dt)
     eps(phi) - div(c grad phi) = eps*          in the domain,
     c grad(phi) . n = 0                        on every boundary (walls, obstacle, outlet),
 
-with eps(phi) = tau_p^{-1}(phi) (eq. 9 inverted).  phi is the stress at the NEW level, so the
+with eps(phi) = tau_p^{-1}(phi) (eq. 9 inverted); eps* is the projection's filtered deposit,
+or with ``packing.eps_sub`` > 0 that plus the unfiltered deposit's excess above eps_sub
+(``sub_filter_target``).  phi is the stress at the NEW level, so the
 correction is exactly the one that makes the new volume fraction consistent with the stress
 that produced it: no wave-speed limit, and eps^{n+1} can exceed eps_cp only through the zeta
 branch, i.e. only where the excess volume cannot be pushed away within the step.
@@ -279,11 +281,12 @@ class _PackingBase:
     #: coefficients a case file's [packing] table may set (discovered by fempic.case)
     defaults = {"eps_min": 0.01}
 
-    def __init__(self, stress, V, rho_p=None, eps_min=0.01):
+    def __init__(self, stress, V, rho_p=None, eps_min=0.01, eps_sub=0.0):
         self.stress = stress
         self.V = V
         self.rho_p = None if rho_p is None else _number("particles.density", rho_p, lo=0.0)
         self.eps_min = eps_min
+        self.eps_sub = _number("packing.eps_sub", eps_sub, lo=0.0, hi=1.0, lo_open=False)
         from dolfinx import fem
         self.phi = fem.Function(V, name="phi")
         self.iterations = 0
@@ -299,6 +302,31 @@ class _PackingBase:
             eps_star = tmp
         n = self.V.dofmap.index_map.size_local
         return np.asarray(eps_star.x.array[:n], dtype=float).copy()
+
+    def sub_filter_target(self, eps_filtered, eps_raw):
+        r"""The volume fraction the packing acts on: the filtered deposit plus the unfiltered
+        deposit's excess above ``eps_sub`` (``packing.eps_sub``; 0 = off: eps_filtered itself).
+
+            eps* = F(eps) + max(0, eps_raw - eps_sub)                                 (SF)
+
+        Why: the conservative filter F of the projection (length L) keeps the Poisson noise
+        of a few parcels per node out of the stiff stress, but it also hides a clump smaller
+        than L.  Where parcels converge onto a surface that holds them (a stagnation point on
+        a rough obstacle) they pile up at single nodes to eps_raw = 1-2.7 (more solid than
+        space) while F(eps) stays at 0.65, and the smooth phi of F(eps) cannot take them
+        apart.  The noise of eps_raw in a bed at eps_cp stays below ~0.7 (docs/models.md,
+        "Sub-filter excess"), so an eps_sub above that lets the packing see only what no
+        noise makes: the clump's excess acts at the mesh scale, and grad(phi) pushes its
+        parcels out within a few steps.  eps_raw must be a P1 Function on the same space.
+        """
+        if not self.eps_sub > 0.0:
+            return eps_filtered
+        from dolfinx import fem
+        from fempic import compat
+        out = fem.Function(eps_filtered.function_space, name="eps_packing")
+        out.x.array[:] = eps_filtered.x.array + np.maximum(eps_raw.x.array - self.eps_sub, 0.0)
+        compat.scatter_forward(out)
+        return out
 
     def correction_velocity(self, grad_phi_at_parcels, eps_p_at_parcels, D_at_parcels, dt,
                             rho_p=None):
@@ -387,8 +415,8 @@ class ImplicitPacking(_PackingBase):
 
     def __init__(self, stress, V, rho_p=None, rtol=1e-10, max_it=60, petsc_options=None,
                  eps_min=0.01, eps_switch=None, use_previous=True, raise_on_failure=False,
-                 open_dofs=None):
-        super().__init__(stress, V, rho_p=rho_p, eps_min=eps_min)
+                 open_dofs=None, eps_sub=0.0):
+        super().__init__(stress, V, rho_p=rho_p, eps_min=eps_min, eps_sub=eps_sub)
         import ufl
         from dolfinx import fem
         from petsc4py import PETSc

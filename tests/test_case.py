@@ -99,6 +99,8 @@ BAD = [
     ("obstacle.shape=sphere", r'obstacle\.shape = "sphere": must be one of cylinder, plate'),
     ("drag.model=stokes", r'drag\.model = "stokes": must be one of wenyu_ergun, wenyu, ergun'),
     ("packing.model=soft", r'packing\.model = "soft": must be one of implicit, explicit'),
+    ("packing.eps_sub=1.2", r"packing\.eps_sub = 1\.2: must be in \[0, 1\)"),
+    ("packing.eps_sub=-0.1", r"packing\.eps_sub = -0\.1: must be in \[0, 1\)"),
     ("damping.model=bgk", r'damping\.model = "bgk": must be one of none, relaxation'),
     ("projection.model=x", r'projection\.model = "x": must be one of filtered, lumped'),
     ("outlet.model=valve", r'outlet\.model = "valve": must be one of orifice'),

@@ -57,6 +57,7 @@ def test_effects_map_to_case_keys_and_unknown_ones_are_refused():
     assert c3.walls.coeffs["mu_w"] == 0.3 and case.walls.coeffs["mu_w"] == 0.0
     c4 = diagnosis.apply_effects(case, {"frictional_stress": 30.0})
     assert c4.frictional.model == "coulomb" and c4.frictional.coeffs["angle_deg"] == 30.0
+    assert c4.packing.coeffs["eps_sub"] == 0.8       # the Coulomb stress runs with it
     assert case.frictional.model == "none"
     assert diagnosis.apply_effects(case, {"frictional_stress": 0}).frictional.model == "none"
     with pytest.raises(CaseError, match="frictional.angle_deg"):

@@ -340,3 +340,44 @@ def test_bed_over_an_open_bottom_keeps_falling(hc):
     assert out == pytest.approx(steps * eps_bed * s, rel=0.01)
     bottom_eps = owned(eps)[np.isclose(X[:, 1], 0.0)]
     assert np.all(np.abs(bottom_eps - eps_bed) < 0.005)
+
+
+def test_sub_filter_excess_is_what_the_packing_pushes_apart(hc):
+    """packing.eps_sub (fempic.stress sub_filter_target, eq. SF of docs/models.md).
+
+    A clump the filter hides: the filtered deposit is a uniform 0.58 (below eps_cp), the
+    unfiltered one holds 1.6 at one node (more solid than space).  On the filtered field alone
+    the packing sees nothing: phi is uniform and grad(phi) = 0, so the clump stays.  With
+    eps_sub = 0.8 the node's excess 0.8 is added, and the implicit solve (conservative:
+    int eps(phi) = int eps*) must move it out: the node's new eps_p comes down to eps_cp (the
+    zeta branch's bound, to 1e-3), the volume leaving its control volume is the excess minus
+    the headroom eps_cp - 0.58, and the other nodes' share rises by the same amount.
+    """
+    V = box(0.02, 0.02, 2.5e-3)
+    n = n_owned(V)
+    xy = V.tabulate_dof_coordinates()[:n, :2]
+    filt = set_owned(fem.Function(V), np.full(n, 0.58))
+    raw_v = np.full(n, 0.58)
+    i = int(np.argmin(np.hypot(xy[:, 0] - 0.01, xy[:, 1] - 0.01)))   # an interior node
+    raw_v[i] = 1.6
+    raw = set_owned(fem.Function(V), raw_v)
+    off = ImplicitPacking(hc, V, rho_p=RHO_P)
+    assert off.sub_filter_target(filt, raw) is filt                  # eps_sub = 0: off
+    phi0 = off.solve(filt, DT, packing_coefficient(DT, RHO_P, 172.0))
+    assert np.ptp(owned(phi0)) <= 1e-9 * owned(phi0).max()           # uniform: no push
+    on = make_packing("implicit", hc, V, rho_p=RHO_P, eps_sub=0.8)
+    target = on.sub_filter_target(filt, raw)
+    expect = np.full(n, 0.58)
+    expect[i] += 1.6 - 0.8
+    np.testing.assert_allclose(owned(target), expect, rtol=0, atol=1e-15)
+    on.solve(target, DT, packing_coefficient(DT, RHO_P, 172.0))
+    assert on.converged
+    e_new = on.eps_new
+    assert e_new[i] <= EPS_CP * (1 + 1e-3)
+    m = on._m
+    moved = m[i] * (target.x.array[i] - e_new[i])
+    assert moved >= m[i] * (0.8 - (EPS_CP - 0.58)) * (1 - 1e-3)
+    others = np.arange(n) != i
+    assert np.sum(m[others] * (e_new[others] - 0.58)) == pytest.approx(moved, rel=1e-8)
+    with pytest.raises(ValueError, match="packing.eps_sub"):
+        make_packing("implicit", hc, V, rho_p=RHO_P, eps_sub=1.5)

@@ -129,6 +129,7 @@ def test_sensitivity_end_to_end(tmp_path):
 # tau_p(0.55) falls from 333 to 185 Pa between the two and drives the discharge itself.
 
 PHYS_END, PHYS_WINDOW = 0.4, 0.15
+EPS_SUB = 0.8          # packing.eps_sub of the Coulomb run (fempic.stress.sub_filter_target)
 
 
 @pytest.fixture(scope="module")
@@ -138,24 +139,28 @@ def eps_cp_pair(tmp_path_factory):
     jobs = [(apply_overrides(case, {"particles.eps_cp": e, "particles.eps_feed": e - 0.05,
                                     "particles.eps_init": e - 0.05}), out / f"eps_cp={e}")
             for e in (0.60, 0.64)]
-    # the same standard run with the rate-independent frictional stress (fempic.frictional)
-    jobs.append((apply_overrides(jobs[0][0], {"frictional.model": "coulomb"}), out / "coulomb"))
+    # the same standard run with the rate-independent frictional stress (fempic.frictional),
+    # with the packing's sub-filter excess on (as the extension is meant to run), and without
+    coulomb = apply_overrides(jobs[0][0], {"frictional.model": "coulomb"})
+    jobs.append((apply_overrides(coulomb, {"packing.eps_sub": EPS_SUB}), out / "coulomb"))
+    jobs.append((coulomb, out / "coulomb_filtered_only"))
     rows = study.run_many(jobs, log=lambda s: None)
-    return {e: (r, _summary(r["run_dir"])) for e, r in zip((0.60, 0.64, "coulomb"), rows)}
+    names = (0.60, 0.64, "coulomb", "coulomb_filtered_only")
+    return {e: (r, _summary(r["run_dir"])) for e, r in zip(names, rows)}
 
 
 @pytest.mark.xfail(strict=True, reason=(
     "the paper's model (eq. 9 only) has no stagnant zone above the reduced case's cylinder: the "
-    "flow is symmetric, k = 1.22 > 1, but the cap moves at 55 % of v_far (its slowest cell), "
-    "not below 5 %, and "
-    "(with the shipped collision damping) there is no separation zone; at full scale with the "
-    "orifice calibrated to the rig's 261 kg/(m^2 s) neither zone either (k 1.11).  Eq. 9 has no "
-    "shear strength: the bed drains like a liquid (tests/test_discharge_law.py).  The Coulomb "
-    "stress extension (frictional.model = coulomb) brings this 5 mm cylinder's cap to rest "
-    "(stagnant 12.5 mm^2, separation 12.5 mm^2, k 1.13) but over-packed (eps_p 0.85-0.89 > "
-    "eps_cp) and not on a 10 mm cylinder (15-21 % of v_far); at full scale near the rig's flux "
-    "(275 kg/(m^2 s)) its cap moves at 6.9 % of v_far and k falls to 0.955: not counted as the "
-    "paper's zones; see docs/paper-comparison.md"))
+    "flow is symmetric, k = 1.22 > 1, but the cap moves at 51-55 % of v_far (its slowest "
+    "cell), not below 5 %, and (with the shipped collision damping) there is no separation "
+    "zone; at full scale with the orifice calibrated to the rig's 261 kg/(m^2 s) neither zone "
+    "either (k 1.11).  Eq. 9 has no shear strength: the bed drains like a liquid "
+    "(tests/test_discharge_law.py).  Neither model extension gives the cap: the Coulomb stress "
+    "(frictional.model = coulomb) slows it to ~20 % of v_far (with packing.eps_sub; its former "
+    "'cap at rest' was a sub-filter clump of 2.65 x more solid than space, "
+    "test_sub_filter_excess_takes_the_clump_apart), side-wall friction mu_w 0.3-0.5 to 27-37 %; "
+    "at full scale near the rig's flux the Coulomb cap moves at ~7 % of v_far with k 0.955 < 1; "
+    "see docs/paper-comparison.md"))
 def test_three_zones_around_the_cylinder(eps_cp_pair):
     """The paper's Fig. 5 with the paper's model: a stagnant cap above the obstacle (nonzero
     area and height), a slip-shear band beside with the velocity peak k > 1 (eq. 10), a
@@ -167,22 +172,42 @@ def test_three_zones_around_the_cylinder(eps_cp_pair):
     assert s["k"] > 1, s["k_detail"]
 
 
-def test_coulomb_stress_brings_the_cap_towards_rest(eps_cp_pair):
+def test_sub_filter_excess_takes_the_clump_apart(eps_cp_pair):
+    """The over-packing monitor (summary.json over_packing: the largest unfiltered nodal eps_p,
+    averaged over the camera frames of the window) on the Coulomb runs.  Reference: a node's
+    control volume cannot hold more solid than its volume (eps_p <= 1); Poisson noise of the
+    ~3-16 parcels per node takes single frames' maxima over ~1000 nodes to 0.8-1.3 (the paper's
+    model: mean 1.16, measured).  Without packing.eps_sub, parcels the Coulomb stress stops
+    on the rough cylinder pile up at single nodes while the 4 mm-filtered field stays at 0.65:
+    the monitor climbs from 0.8 to 2.65 over the run (measured mean 2.63), the control that
+    shows the test can fail; with eps_sub = 0.8 it stays at noise level (measured 0.94)."""
+    (_, clump), (_, fixed) = eps_cp_pair["coulomb_filtered_only"], eps_cp_pair["coulomb"]
+    c, f = clump["over_packing"], fixed["over_packing"]
+    print(f"\nover-packing monitor, mean of the frames' max eps_raw: Coulomb {c}, with eps_sub "
+          f"{f}; paper's model {eps_cp_pair[0.60][1]['over_packing']}")
+    assert c["eps_raw_max_mean"] > 1.5              # 1.5 x more solid than space, all window
+    assert f["eps_raw_max_mean"] < 1.2              # noise level (between 0.94 and 1.16 seen)
+    assert f["frames"] >= 10 and c["frames"] >= 10
+
+
+def test_coulomb_stress_slows_the_cap(eps_cp_pair):
     """The frictional extension's gain, against the paper's model as the control (the same
     case, seed and window): the beads' rate-independent Coulomb yield (frictional.model =
-    coulomb, phi_f = 25 deg, rough obstacle) slows the cap on the cylinder, the slowest field
-    cell on its top, from 55 % of v_far to ~1 % (measured 0.548 -> 0.011), and a separation
-    zone appears below, with k > 1 kept.  The factor 1/2 asked is far outside the run-to-run
-    scatter (two seeds: 1.1 and 0.8 % with coulomb).  What it does not show: the paper's
-    stagnant zone (the cap here is over-packed; see test_three_zones_around_the_cylinder).
-    Measured: see docs/paper-comparison.md."""
+    coulomb, phi_f = 25 deg, rough obstacle, packing.eps_sub = 0.8) slows the cap on the
+    cylinder, the slowest field cell on its top, from 55 % of v_far to 19-25 % (measured in
+    three realisations, seeds 1 and 2 and this fixture's feed at 0.60 - 0.05: 0.194, 0.206,
+    0.253 against the paper's model's 0.548; 0.512 with eps_sub), and a separation zone appears
+    below (18.75-25 mm^2), with k > 1 kept (1.163-1.165).  The bound, 0.6 x the control
+    (0.33), lies 0.08 above the least slowed of them, more than the three's spread (0.06).  What it
+    does not give: the paper's stagnant zone (no cell below 5 %; see
+    test_three_zones_around_the_cylinder).  docs/paper-comparison.md."""
     (_, s0), (_, s1) = eps_cp_pair[0.60], eps_cp_pair["coulomb"]
     c0, c1 = s0["zones"]["stagnant"]["v_min_frac"], s1["zones"]["stagnant"]["v_min_frac"]
     print(f"\ncap / v_far: paper's model {c0:.3f} (k {s0['k']:.3f}), coulomb {c1:.3f} "
           f"(k {s1['k']:.3f}); coulomb zones {s1['zones']['stagnant']}, separation "
           f"{s1['zones']['separation']['area']:.3g} m^2, m_dot {s0['mass_flux']:.1f} -> "
           f"{s1['mass_flux']:.1f}")
-    assert c1 < 0.5 * c0
+    assert c1 < 0.6 * c0
     assert s1["zones"]["separation"]["area"] > 0, s1["zones"]["separation"]
     assert s1["k"] > 1, s1["k_detail"]
 
