@@ -314,10 +314,12 @@ class _PackingBase:
         than L.  Where parcels converge onto a surface that holds them (a stagnation point on
         a rough obstacle) they pile up at single nodes to eps_raw = 1-2.7 (more solid than
         space) while F(eps) stays at 0.65, and the smooth phi of F(eps) cannot take them
-        apart.  The noise of eps_raw in a bed at eps_cp stays below ~0.7 (docs/models.md,
-        "Sub-filter excess"), so an eps_sub above that lets the packing see only what no
-        noise makes: the clump's excess acts at the mesh scale, and grad(phi) pushes its
-        parcels out within a few steps.  eps_raw must be a P1 Function on the same space.
+        apart.  In the bulk of a bed the noise of eps_raw stays mostly below ~0.8 (the half
+        control volumes on walls and obstacle reach 1-1.3; docs/models.md, "Sub-filter
+        excess"), so eps_sub ~ 0.8 lets the packing see mostly what no noise makes: the
+        clump's excess acts at the mesh scale, and grad(phi) pushes its parcels out (on the
+        reduced case; not the Coulomb stress's lump at full scale, docs/paper-comparison.md).
+        eps_raw must be a P1 Function on the same space.
         """
         if not self.eps_sub > 0.0:
             return eps_filtered
