@@ -317,8 +317,8 @@ class _PackingBase:
         apart.  In the bulk of a bed the noise of eps_raw stays mostly below ~0.8 (the half
         control volumes on walls and obstacle reach 1-1.3; docs/models.md, "Sub-filter
         excess"), so eps_sub ~ 0.8 lets the packing see mostly what no noise makes: the
-        clump's excess acts at the mesh scale, and grad(phi) pushes its parcels out (on the
-        reduced case; not the Coulomb stress's lump at full scale, docs/paper-comparison.md).
+        clump's excess acts at the mesh scale, and grad(phi) pushes its parcels out.  What
+        is smaller than a node's control volume (streaks of 0.5 mm) it cannot see either.
         eps_raw must be a P1 Function on the same space.
         """
         if not self.eps_sub > 0.0:

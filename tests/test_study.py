@@ -159,8 +159,8 @@ def eps_cp_pair(tmp_path_factory):
     "(frictional.model = coulomb) slows it to ~20 % of v_far (with packing.eps_sub; its former "
     "'cap at rest' was a sub-filter clump of 2.65 x more solid than space, "
     "test_sub_filter_excess_takes_the_clump_apart), side-wall friction mu_w 0.3-0.5 to 27-37 %; "
-    "at full scale near the rig's flux the Coulomb cap moves at ~7 % of v_far with k 0.955 < 1, "
-    "on a lump of parcels that eps_sub does not remove there; see docs/paper-comparison.md"))
+    "at full scale near the rig's flux the Coulomb cap moves at ~7 % of v_far with k 0.955 < 1; "
+    "see docs/paper-comparison.md"))
 def test_three_zones_around_the_cylinder(eps_cp_pair):
     """The paper's Fig. 5 with the paper's model: a stagnant cap above the obstacle (nonzero
     area and height), a slip-shear band beside with the velocity peak k > 1 (eq. 10), a
