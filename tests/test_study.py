@@ -176,7 +176,7 @@ def test_sub_filter_excess_takes_the_clump_apart(eps_cp_pair):
     """The over-packing monitor (summary.json over_packing: the largest unfiltered nodal eps_p,
     averaged over the camera frames of the window) on the Coulomb runs.  Reference: a node's
     control volume cannot hold more solid than its volume (eps_p <= 1); Poisson noise of the
-    ~3-16 parcels per node takes single frames' maxima over ~1000 nodes to 0.8-1.3 (the paper's
+    ~14 parcels per node (half on walls) takes single frames' maxima over ~1000 nodes to 0.8-1.3 (the paper's
     model: mean 1.16, measured).  Without packing.eps_sub, parcels the Coulomb stress stops
     on the rough cylinder pile up at single nodes while the 4 mm-filtered field stays at 0.65:
     the monitor climbs from 0.8 to 2.65 over the run (measured mean 2.63), the control that
