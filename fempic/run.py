@@ -62,6 +62,16 @@ class Observer:
             self.profiles.add(x, v, vol, t=sim.t)
             self.field.add(x, v, vol, t=sim.t)
 
+    def over_packing(self, t0):
+        """The over-packing monitor over the frames from t0 (the last frame if none)."""
+        frames = [f for f in self.packing_frames if f[0] >= t0] or self.packing_frames[-1:]
+        if not frames:
+            return dict(eps_raw_max=float("nan"), eps_raw_max_mean=float("nan"),
+                        nodes_above_1_max=0, frames=0)
+        _, e, n = (np.array(c) for c in zip(*frames))
+        return dict(eps_raw_max=float(e.max()), eps_raw_max_mean=float(e.mean()),
+                    nodes_above_1_max=int(n.max()), frames=len(frames))
+
     def maybe_sample(self, sim):
         if sim.t + 1e-12 >= self.next_t:
             self.sample(sim)
@@ -100,15 +110,8 @@ def summarise(sim: Simulation, observer: Observer, wall_time):
         zones = obs.zones(field, ob, k["v_far"], masks=True) if np.isfinite(k["v_far"]) else None
         # the zone masks (grids) go to the field plot, not into summary.json
         field["zone_masks"] = zones.pop("masks", None) if zones else None
-        frames = [f for f in observer.packing_frames if f[0] >= t0] or \
-            observer.packing_frames[-1:]
-        packing = dict(eps_raw_max=max((f[1] for f in frames), default=float("nan")),
-                       eps_raw_max_mean=float(np.mean([f[1] for f in frames]))
-                       if frames else float("nan"),
-                       nodes_above_1_max=max((f[2] for f in frames), default=0),
-                       frames=len(frames))
         out = dict(mass_flux=flux["mass_flux"], mass_flux_err=flux.get("mass_flux_err"),
-                   k=k["k"], k_detail=k, zones=zones, over_packing=packing,
+                   k=k["k"], k_detail=k, zones=zones, over_packing=observer.over_packing(t0),
                    quasi_steady=dict(report, t_start_used=t0, reached=bool(t_qs is not None)),
                    sampling_window=[t0, t_end], profiles=rows, field=field)
     out = comm.bcast(out, root=0)

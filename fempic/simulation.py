@@ -251,9 +251,11 @@ class Simulation:
         return n_new
 
     # -- coupling fields -------------------------------------------------------------------
-    def deposit_eps(self):
-        """eps_p of the parcels onto P1 (filtered); the gas gets eps_g = 1 - eps_p."""
-        eps = self.proj.eps_p(self.parcels)
+    def deposit_eps(self, raw=None):
+        """eps_p of the parcels onto P1 (filtered); the gas gets eps_g = 1 - eps_p.  raw: the
+        unfiltered deposit of the same parcels when the caller has it (it is filtered, not
+        deposited again)."""
+        eps = self.proj.eps_p(self.parcels) if raw is None else self.proj.filter(raw)
         self.eps_p = eps
         self.gas.eps_g.x.array[:] = 1.0 - np.minimum(eps.x.array, 0.999)
         return eps
@@ -326,11 +328,13 @@ class Simulation:
         self.timing["parcels"] += _time.perf_counter() - tic
         # implicit packing on the predicted volume fraction
         tic = _time.perf_counter()
-        eps_f = self.deposit_eps()
         p = self.parcels
-        eps_star = eps_f
         if self.packing.eps_sub > 0.0 and self.filtered:
-            eps_star = self.packing.sub_filter_target(eps_f, self.proj.eps_p(p, filtered=False))
+            raw = self.proj.eps_p(p, filtered=False)
+            eps_f = self.deposit_eps(raw)
+            eps_star = self.packing.sub_filter_target(eps_f, raw)
+        else:
+            eps_f = eps_star = self.deposit_eps()
         self.phi = self.packing.solve(eps_star, dt, coef=self._packing_coefficient(eps_f, beta))
         self.stats["packing_iterations"] += getattr(self.packing, "iterations", 0)
         lam = self.locator.barycentric(p.x, p.cell)

@@ -176,11 +176,12 @@ def test_sub_filter_excess_takes_the_clump_apart(eps_cp_pair):
     """The over-packing monitor (summary.json over_packing: the largest unfiltered nodal eps_p,
     averaged over the camera frames of the window) on the Coulomb runs.  Reference: a node's
     control volume cannot hold more solid than its volume (eps_p <= 1); Poisson noise of the
-    ~14 parcels per node (half on walls) takes single frames' maxima over ~1000 nodes to 0.8-1.3 (the paper's
-    model: mean 1.16, measured).  Without packing.eps_sub, parcels the Coulomb stress stops
-    on the rough cylinder pile up at single nodes while the 4 mm-filtered field stays at 0.65:
-    the monitor climbs from 0.8 to 2.65 over the run (measured mean 2.63), the control that
-    shows the test can fail; with eps_sub = 0.8 it stays at noise level (measured 0.94)."""
+    ~14 parcels per node (half on walls) takes single frames' maxima over ~1000 nodes to
+    0.8-1.3 (the paper's model: mean 1.16, measured).  Without packing.eps_sub, parcels the
+    Coulomb stress stops on the rough cylinder pile up at single nodes while the 4 mm-filtered
+    field stays at 0.65: the monitor climbs from 0.8 to 2.65 over the run (measured mean
+    2.63), the control that shows the test can fail; with eps_sub = 0.8 it stays at noise level
+    (measured 0.94)."""
     (_, clump), (_, fixed) = eps_cp_pair["coulomb_filtered_only"], eps_cp_pair["coulomb"]
     c, f = clump["over_packing"], fixed["over_packing"]
     print(f"\nover-packing monitor, mean of the frames' max eps_raw: Coulomb {c}, with eps_sub "
@@ -198,8 +199,8 @@ def test_coulomb_stress_slows_the_cap(eps_cp_pair):
     three realisations, seeds 1 and 2 and this fixture's feed at 0.60 - 0.05: 0.194, 0.206,
     0.253 against the paper's model's 0.548; 0.512 with eps_sub), and a separation zone appears
     below (18.75-25 mm^2), with k > 1 kept (1.163-1.165).  The bound, 0.6 x the control
-    (0.33), lies 0.08 above the least slowed of them, more than the three's spread (0.06).  What it
-    does not give: the paper's stagnant zone (no cell below 5 %; see
+    (0.33), lies 0.08 above the least slowed of them, more than the three's spread (0.06).
+    What it does not give: the paper's stagnant zone (no cell below 5 %; see
     test_three_zones_around_the_cylinder).  docs/paper-comparison.md."""
     (_, s0), (_, s1) = eps_cp_pair[0.60], eps_cp_pair["coulomb"]
     c0, c1 = s0["zones"]["stagnant"]["v_min_frac"], s1["zones"]["stagnant"]["v_min_frac"]
