@@ -208,6 +208,11 @@ MODEL_COEFFS: dict[str, dict[str, dict[str, CoeffSpec]]] = {
                                 doc="augmented-Lagrangian iterations per step, at most"),
             "tol": CoeffSpec(default=1e-3, lo=0.0, hi=1.0, lo_open=True, hi_open=True,
                              doc="relative L2 tolerance of |dev D(u) - gamma|"),
+            "mu_wall": CoeffSpec(lo=0.0, lo_open=True, unit="-",
+                                 doc="Coulomb friction coefficient of the beads on the rough "
+                                     "boundaries (frictional.no_slip): they slide where the "
+                                     "wall traction reaches mu_wall phi (eq. C3); omitted: "
+                                     "they stick (u = 0)"),
         },
     },
 }
@@ -433,6 +438,10 @@ class Observe:
     sample_interval: float = _spec(0.001, unit="s", lo=0, lo_open=True,
                                    doc="time between camera frames sampled for the profiles "
                                        "(the rig's camera: 1000 fps)")
+    field_cell: float = _spec(0.0, unit="m", lo=0,
+                              doc="cell of the time-averaged field the zones are measured on "
+                                  "(the rig's PIV: 8 px windows, about 1 mm), <= width; 0: "
+                                  "max(bin_width, mesh.size)")
 
 
 @dataclass(frozen=True)
@@ -648,6 +657,9 @@ def _cross_checks(case: Case) -> None:
     if not o.bin_width <= g.width:
         raise CaseError(f"observe.bin_width = {_fmt(o.bin_width)}: must be <= geometry.width = "
                         f"{g.width:g} m")
+    if not o.field_cell <= g.width:
+        raise CaseError(f"observe.field_cell = {_fmt(o.field_cell)}: must be <= geometry.width "
+                        f"= {g.width:g} m (0: max(bin_width, mesh.size))")
 
 
 def case_from_dict(data: Mapping[str, Any], check_geometry: bool = True) -> Case:

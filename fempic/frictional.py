@@ -103,6 +103,8 @@ class _FrictionBase:
         fdim = mesh.topology.dim - 1
         facets = np.concatenate([facet_tags.find(tags[n]) for n in NO_SLIP_CHOICES[no_slip]]
                                 + [np.zeros(0, np.int32)]).astype(np.int32)
+        self._rough = [tags[n] for n in NO_SLIP_CHOICES[no_slip]]
+        self._facet_tags = facet_tags
         self.bcs = [compat.dirichlet_bc(np.zeros(self.gdim), V, fdim, facets)]
         self._A = None
         opts = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
@@ -122,7 +124,11 @@ class _FrictionBase:
         self._diag.x.array.reshape(-1, self.gdim)[:] = (rho_f * self._m / dt)[:, None]
         self._A.setDiagonal(compat.petsc_vector(self._diag), addv=PETSc.InsertMode.ADD_VALUES)
         self._A.assemble()
+        self._boundary_operator(self._A)
         self._ksp.setOperators(self._A)
+
+    def _boundary_operator(self, A):
+        """Nodal boundary terms added to the assembled operator (none: rough = no-slip)."""
 
     def _linear_solve(self, b):
         compat.set_bc(b, self.bcs)
@@ -221,18 +227,41 @@ class CoulombPlastic(_FrictionBase):
     a region needs stays below tau_y, gamma = 0 exactly: it is rigid, without the regularised
     model's creep.  r = max(rho_w) h^2 / dt (h the mean cell size) balances the two operators;
     gamma and lambda are kept from step to step (a warm start).
+
+    Wall friction (``mu_wall`` given): the rough boundaries hold the beads by Coulomb's law
+    instead of sticking: a bead slides along the wall where the tangential traction reaches
+    mu_wall times the normal stress, taken as phi, and rests where it does not.  The
+    functional gets the wall's plastic dissipation and an impermeability penalty, node by node
+    (M_b = int_Gamma psi_b ds the node's share of the rough boundary, n_b its unit normal,
+    P_b = I - n_b n_b^T the tangential projection):
+
+        J_w(u) = sum_b M_b (mu_wall phi_b |P_b u_b| + (kappa / 2) (n_b . u_b)^2)         (C3)
+
+    and ALG2 treats the slip s_b ~ P_b u_b as it treats gamma, with a multiplier mu_b and
+    r_b = r / h: the u-step adds M_b (r_b P_b + kappa n_b n_b^T) to node b's block and
+    M_b r_b (s_b - mu_b / r_b) to its right-hand side; then
+        s_b = max(0, 1 - mu_wall phi_b / (r_b |xi_b|)) xi_b,  xi_b = P_b u_b + mu_b / r_b,
+        mu_b += r_b (P_b u_b - s_b).
+    kappa = 1e3 r_b: the wall lets through 1e-3 of the normal velocity the bed would have
+    without it (the parcels' wall collisions take the rest).  Omitted: u = 0 there.
     """
 
     defaults = {"angle_deg": 25.0, "no_slip": "obstacle", "max_it": 30, "tol": 1e-3}
 
     def __init__(self, proj, facet_tags, tags, interp, angle_deg=25.0, no_slip="obstacle",
-                 max_it=30, tol=1e-3, petsc_options=None):
+                 max_it=30, tol=1e-3, mu_wall=None, petsc_options=None):
         super().__init__(proj, facet_tags, tags, interp, angle_deg, no_slip, petsc_options)
         if not (isinstance(max_it, int) and max_it >= 1):
             raise ValueError(f"frictional.max_it = {max_it!r}; allowed: an integer >= 1")
         if not (isinstance(tol, (int, float)) and 0 < tol < 1):
             raise ValueError(f"frictional.tol = {tol!r}; allowed: 0 < tol < 1")
+        if mu_wall is not None and not (isinstance(mu_wall, (int, float)) and mu_wall > 0
+                                        and math.isfinite(mu_wall)):
+            raise ValueError(f"frictional.mu_wall = {mu_wall!r}; allowed: > 0 (the beads' "
+                             "Coulomb friction coefficient on the rough boundaries), or omitted "
+                             "(they stick)")
         self.max_it, self.tol = int(max_it), float(tol)
+        self.mu_wall = None if mu_wall is None else float(mu_wall)
         mesh, gd = self.mesh, self.gdim
         T0 = compat.tensor_space(mesh, 0, "DG")
         S0 = compat.scalar_space(mesh, 0, "DG")
@@ -249,12 +278,70 @@ class CoulombPlastic(_FrictionBase):
         self._n_own = mesh.topology.index_map(mesh.topology.dim).size_local
         self.h = (proj.total_m / mesh.comm.allreduce(self._n_own)) ** (1.0 / gd)
         self._vol = compat.cell_volumes(mesh)[:self._n_own]
+        if self.mu_wall is not None:
+            self.bcs = []
+            self._wall_nodes()
+
+    def _wall_nodes(self):
+        """Owned nodes b of the rough boundaries, their M_b and unit normals n_b (C3)."""
+        gd, mesh, V = self.gdim, self.mesh, self.V
+        n_own = V.dofmap.index_map.size_local
+        self._wb, self._Mb, self._nb = np.zeros(0, np.int32), np.zeros(0), np.zeros((0, gd))
+        if self._rough:
+            ds = ufl.Measure("ds", domain=mesh, subdomain_data=self._facet_tags)
+            d_rough = sum((ds(t) for t in self._rough[1:]), ds(self._rough[0]))
+            w = ufl.TestFunction(V)
+            vecs = []
+            for expr in (ufl.as_vector([1.0] + [0.0] * (gd - 1)), ufl.FacetNormal(mesh)):
+                b = compat.assemble_vector(compat.form(ufl.inner(expr, w) * d_rough))
+                compat.ghost_update_add(b)
+                vecs.append(b.array.reshape(-1, gd)[:n_own].copy())
+            M, N = vecs[0][:, 0], vecs[1]
+            self._wb = np.flatnonzero(M > 0).astype(np.int32)
+            self._Mb = M[self._wb]
+            self._nb = N[self._wb] / np.linalg.norm(N[self._wb], axis=1)[:, None]
+        self._sb = np.zeros((len(self._wb), gd))
+        self._mub = np.zeros((len(self._wb), gd))
+        self._pv = np.empty(self.proj.n_local)
+
+    def _boundary_operator(self, A):
+        """Add M_b (r_b P_b + kappa n_b n_b^T) to the blocks of the wall nodes (C3)."""
+        if self.mu_wall is None or not len(self._wb):
+            return
+        gd, rb = self.gdim, float(self._r.value) / self.h
+        nn = self._nb[:, :, None] * self._nb[:, None, :]
+        blocks = self._Mb[:, None, None] * (rb * (np.eye(gd)[None] - nn) + 1e3 * rb * nn)
+        for b, blk in zip(self._wb, blocks):    # a loop over boundary nodes, not parcels
+            A.setValuesBlockedLocal([int(b)], [int(b)], blk.ravel(),
+                                    addv=PETSc.InsertMode.ADD_VALUES)
+        A.assemble()
+
+    def _wall_step(self, rb):
+        """The slip and multiplier updates of (C3) from the current u; returns the squared
+        residual and slip norms sum_b M_b |.|^2 (owned nodes)."""
+        gd = self.gdim
+        ub = self.u.x.array.reshape(-1, gd)[self._wb]
+        n = self._nb
+        ut = ub - np.einsum("bi,bi->b", ub, n)[:, None] * n
+        self._pv[self.perm] = self.p.x.array
+        tau_w = self.mu_wall * np.maximum(self._pv[self._wb], 0.0)
+        xi = ut + self._mub / rb
+        mag = np.linalg.norm(xi, axis=1)
+        self._sb = np.maximum(0.0, 1.0 - tau_w / np.maximum(rb * mag, 1e-300))[:, None] * xi
+        res = ut - self._sb
+        self._mub += rb * res
+        return (float(self._Mb @ np.einsum("bi,bi->b", res, res)),
+                float(self._Mb @ np.einsum("bi,bi->b", ut, ut)))
 
     def reset(self):
-        """Forget the warm start (gamma = lambda = 0): the next step starts stress-free."""
+        """Forget the warm start (gamma = lambda = 0, and the wall slip and its multiplier):
+        the next step starts stress-free."""
         super().reset()
         self.gamma.x.array[:] = 0.0
         self.lam.x.array[:] = 0.0
+        if self.mu_wall is not None:
+            self._sb[:] = 0.0
+            self._mub[:] = 0.0
 
     @staticmethod
     def _norm(a):
@@ -277,11 +364,16 @@ class CoulombPlastic(_FrictionBase):
         gd = self.gdim
         base = jw * (self._m / dt)[:, None]
         b = compat.petsc_vector(self.rhs)
+        wall = self.mu_wall is not None and comm.allreduce(len(self._wb)) > 0
+        rb = r / self.h
         for it in range(1, self.max_it + 1):
             compat.assemble_vector(self._L, b)
             compat.ghost_update_add(b)
             with b.localForm() as loc:
                 loc.array[:] += base.ravel()
+                if wall:
+                    rhs = loc.array.reshape(-1, gd)
+                    rhs[self._wb] += (self._Mb * rb)[:, None] * (self._sb - self._mub / rb)
             self._linear_solve(b)
             self._devD.interpolate(self._e_devD)
             D = self._devD.x.array.reshape(-1, gd, gd)
@@ -291,7 +383,11 @@ class CoulombPlastic(_FrictionBase):
             res = D - g
             self.gamma.x.array[:] = g.ravel()
             self.lam.x.array[:] += r * res.ravel()
-            if self._l2_sq(res) <= self.tol ** 2 * max(self._l2_sq(D), 1e-300):
+            done = self._l2_sq(res) <= self.tol ** 2 * max(self._l2_sq(D), 1e-300)
+            if wall:            # the wall slip has converged too (relative, in its own norm)
+                w_res, w_ut = (comm.allreduce(v) for v in self._wall_step(rb))
+                done = done and w_res <= self.tol ** 2 * max(w_ut, 1e-300)
+            if done:
                 break
         self.iterations = it
         return self.u, jw / rho_f[:, None]

@@ -44,7 +44,8 @@ class Observer:
         # so that the averaging can start close to the detected quasi-steady time
         block = int(max(1, min(50, case.time.sample_window / self.interval / 10)))
         self.field = obs.FieldSampler((-geo.width / 2, geo.width / 2), (0.0, geo.height),
-                                      max(ob.bin_width, case.mesh.size), geo.depth, block=block)
+                                      ob.field_cell or max(ob.bin_width, case.mesh.size),
+                                      geo.depth, block=block)
         self.next_t = 0.0
         self.packing_frames = []          # (t, max unfiltered nodal eps_p, nodes above 1)
 

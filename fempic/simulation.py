@@ -22,10 +22,6 @@ One step, dt, in the order the data flows (paper eqs 1-9):
    Optional model extension (``walls.mu_w`` > 0, fempic.friction): Coulomb friction against
    the front and back walls of the quasi-2D gap acts on v* here, before the move, with the
    previous step's granular pressure phi, so that a parcel it holds does not move;
-   Optional model extension (``frictional.model = "schaeffer"`` or ``"coulomb"``,
-   fempic.frictional): the Coulomb shear stress of the dense bed, sin(phi_f) phi at yield,
-   implicit vector solves on P1 for the mass-averaged particle velocity (regularised: one;
-   rate independent: augmented-Lagrangian iterations); its FLIP increment acts on v* here;
 4. **move and walls**: x* = x + dt v*, reflections with r_n, r_t, exits counted, migration;
 5. **feed**: the silo tops up the feed band, with no more parcels than have left;
 6. **packing** (eq 9's gradient, implicit): the predicted, filtered eps* is projected (with
@@ -39,6 +35,16 @@ One step, dt, in the order the data flows (paper eqs 1-9):
    velocity and the displacement then differed: a still bed kept a stored v_y of -5.8 mm/s,
    and a draining bed discharged 2.0 times faster (1.6 times in vacuum) than with one
    correction.  docs/coupling.md has the numbers.)
+   Optional model extension (``frictional.model = "schaeffer"`` or ``"coulomb"``,
+   fempic.frictional): the Coulomb shear stress of the dense bed, sin(phi_f) phi at yield with
+   this step's phi, implicit vector solves on P1 for the mass-averaged particle velocity
+   (regularised: one; rate independent: augmented-Lagrangian iterations); its FLIP increment
+   dv acts on the packed velocity here and the parcels move by dt dv.  After the packing, not
+   before the move: the packing's correction is a potential flow, isotropic and frictionless,
+   so, applied after the friction, it undid the rigidity of a region below yield: on the
+   reduced case's cylinder the friction held the cap and the packing pushed it about at
+   0.38 v_far each step, a cap that circulated at 19-25 % of v_far (docs/models.md,
+   "Frictional stress: where in the step");
 7. **parcels -> mesh**: eps_p, so eps_g = 1 - eps_p, and the particle volume flux eps_p v_p,
    whose divergence is d(eps_g)/dt in the gas continuity equation;
 8. **gas step** (fempic.gas), without convection: in the dense regime the gas inertia
@@ -306,10 +312,6 @@ class Simulation:
         if self.damping.active:
             v_bar, u_sqr = self._local_velocity_statistics(v_star, lam)
             v_star = self.damping.apply(v_star, v_bar, dt, eps_p=eps_p, u_sqr=u_sqr)
-        if self.frictional is not None:
-            phi = (self.stress.tau(self.eps_p.x.array) if self.phi is None else self.phi)
-            v_star = self.frictional.apply(v_star, p, lam, m * (1.0 + D * dt), phi, dt)
-            self.stats["frictional_iterations"] += self.frictional.iterations
         if self.friction is not None:
             tau_p = (self.stress.tau(eps_p) if self.phi is None
                      else self.interp.value(self.phi, p.cell, lam))
@@ -348,6 +350,8 @@ class Simulation:
         p.v = p.v + du
         self._move(dt * du)
         self.timing["parcels"] += _time.perf_counter() - tic
+        if self.frictional is not None:
+            self._frictional_step(dt)
         tic = _time.perf_counter()
         self.gas.eps_g_n.x.array[:] = self.gas.eps_g.x.array
         self.deposit_eps()
@@ -365,6 +369,22 @@ class Simulation:
         self.t += dt
         self.nstep += 1
         self.check_balance()
+
+    def _frictional_step(self, dt):
+        """The frictional stress on the packed velocity, with this step's phi; the parcels
+        move by dt times the velocity change (a parcel's velocity is the one it moved with)."""
+        tic = _time.perf_counter()
+        p = self.parcels
+        lam = self.locator.barycentric(p.x, p.cell)
+        weights = p.mass() * (1.0 + p.extra["D"] * dt)     # the implicit drag's, as in step 3
+        v_new = self.frictional.apply(p.v, p, lam, weights, self.phi, dt)
+        self.stats["frictional_iterations"] += self.frictional.iterations
+        dv = v_new - p.v
+        p.v = v_new
+        self.timing["coupling"] += _time.perf_counter() - tic
+        tic = _time.perf_counter()
+        self._move(dt * dv)
+        self.timing["parcels"] += _time.perf_counter() - tic
 
     def _move(self, dx):
         """Displace the parcels by dx with walls, exits and migration; book the exits."""

@@ -6,7 +6,9 @@ parcels (sum_p w_p dv_p = 0, the FE form's A 1 = 0), to round-off; a rigid motio
 untouched.  (2) Coulomb's law on a slab between two rough vertical walls under gravity: the
 walls resist with the yield stress tau_y = sin(phi_f) p each, so a slab whose weight exceeds
 2 tau_y per unit height slides with a = g - 2 tau_y / (rho_m B) (B the width of the moving
-material), and one whose weight does not stays (it creeps, at strain rates below gamma_0).
+material), and one whose weight does not stays (it creeps, at strain rates below gamma_0).  (3) The same
+slab on Coulomb walls (frictional.mu_wall, eq. C3): a plug sliding with a = g - 2 mu_wall p
+L_w / m, or held.
 """
 import math
 
@@ -85,6 +87,10 @@ MODELS = {"schaeffer": lambda proj, ft: SchaefferFriction(proj, ft, TAGS, None, 
                                                          gamma_0=0.1, no_slip="walls"),
           "coulomb": lambda proj, ft: CoulombPlastic(proj, ft, TAGS, None, angle_deg=30.0,
                                                      no_slip="walls", max_it=200, tol=1e-6)}
+MU_WALL = 0.25          # below sin(30 deg) = 0.5: the walls give way before the bed does
+WALL_MODEL = lambda proj, ft: CoulombPlastic(proj, ft, TAGS, None, angle_deg=30.0,  # noqa: E731
+                                             no_slip="walls", max_it=400, tol=1e-6,
+                                             mu_wall=MU_WALL)
 
 
 def _slab(tau_ratio, steps, model="schaeffer", dt=5e-4):
@@ -97,7 +103,7 @@ def _slab(tau_ratio, steps, model="schaeffer", dt=5e-4):
     mesh = dom.mesh
     Q1 = compat.scalar_space(mesh, 1)
     proj = Projector(mesh, Q1, depth=case.geometry.depth, cg=CellGeometry(mesh, dom.facet_tags))
-    fr = MODELS[model](proj, dom.facet_tags)
+    fr = (MODELS[model] if model in MODELS else WALL_MODEL)(proj, dom.facet_tags)
     rho_m, g, b = 2474.0 * 0.58, 9.81, W / 2
     tau_y = tau_ratio * rho_m * g * b
     p = np.full(Q1.dofmap.index_map.size_local + Q1.dofmap.index_map.num_ghosts,
@@ -107,7 +113,8 @@ def _slab(tau_ratio, steps, model="schaeffer", dt=5e-4):
     j = compat.dolfinx.fem.Function(fr.V)
     u = np.zeros((rho.x.array.size, 2))
     free = np.ones(len(u), bool)
-    free[np.asarray(fr.bcs[0].dof_indices()[0]) // 2] = False    # unrolled -> block
+    if fr.bcs:                  # no-slip walls: the wall nodes do not move
+        free[np.asarray(fr.bcs[0].dof_indices()[0]) // 2] = False    # unrolled -> block
     m = fr._m
     ts, means = [], []
     for n in range(steps):
@@ -143,3 +150,29 @@ def test_slab_below_yield_holds(model):
           f"{ubar[-1] * 1e3:.4f} mm/s (free fall: {9.81 * ts[-1]:.2f} m/s)")
     # below yield the strain rate stays below gamma_0 = 0.1/s, so |u| < gamma_0 b = 1 mm/s
     assert abs(ubar[-1]) < 0.1 * W / 2
+
+
+@pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="serial check")
+@pytest.mark.parametrize("tau_ratio, slides", [(0.5, True), (3.0, False)])
+def test_slab_slides_on_coulomb_walls(tau_ratio, slides):
+    """Coulomb wall friction (frictional.mu_wall, eq. C3) on the same slab: with mu_wall =
+    0.25 < sin(phi_f) = 0.5 the walls give way first, so the slab is a plug sliding on them
+    with a = g - 2 mu_wall p L_w / m (L_w = H + 5 mm the walls' height, m the slab's mass per
+    depth) when its weight exceeds the walls' hold, and stays put when it does not (the
+    rate-independent law: no creep)."""
+    ts, ubar, mass, tau_y = _slab(tau_ratio, 140, "coulomb_wall")
+    p = tau_y / math.sin(math.radians(30.0))
+    hold = 2.0 * MU_WALL * p * (H + 0.005)
+    a_ref = -(9.81 - hold / mass)
+    i0, i1 = np.searchsorted(ts, 0.05), len(ts) - 1
+    a = (ubar[i1] - ubar[i0]) / (ts[i1] - ts[i0])
+    print(f"\nslab on Coulomb walls, hold / weight = {hold / (9.81 * mass):.2f}: a = {a:.4f} "
+          f"m/s^2 (sliding plug: {a_ref:.4f}), u(end) = {ubar[-1] * 1e3:.4f} mm/s")
+    if slides:
+        assert hold < 9.81 * mass
+        # 2 %: ALG2 to tol 1e-6; the wall's normal penalty lets through 1e-3 of the normal
+        # velocity, and a plug has none
+        assert a == pytest.approx(a_ref, rel=0.02)
+    else:
+        assert hold > 9.81 * mass
+        assert abs(ubar[-1]) < 1e-3 * 9.81 * ts[-1]       # a thousandth of a free fall

@@ -155,12 +155,13 @@ def eps_cp_pair(tmp_path_factory):
     "cell), not below 5 %, and (with the shipped collision damping) there is no separation "
     "zone; at full scale with the orifice calibrated to the rig's 261 kg/(m^2 s) neither zone "
     "either (k 1.11).  Eq. 9 has no shear strength: the bed drains like a liquid "
-    "(tests/test_discharge_law.py).  Neither model extension gives the cap: the Coulomb stress "
-    "(frictional.model = coulomb) slows it to ~20 % of v_far (with packing.eps_sub; its former "
-    "'cap at rest' was a sub-filter clump of 2.65 x more solid than space, "
-    "test_sub_filter_excess_takes_the_clump_apart), side-wall friction mu_w 0.3-0.5 to 27-37 %; "
-    "at full scale near the rig's flux the Coulomb cap moves at ~7 % of v_far with k 0.955 < 1; "
-    "see docs/paper-comparison.md"))
+    "(tests/test_discharge_law.py).  No model extension gives all three zones at once on this "
+    "case: the Coulomb stress (frictional.model = coulomb, with packing.eps_sub) brings the cap "
+    "to 7-10 % of v_far in these 2.5 mm cells (4 % in 1.25 mm cells: a stagnant zone) with a "
+    "separation zone, but the bed then moves as a plug and the slip-shear peak is gone (k "
+    "0.95-0.97 < 1); a smooth obstacle or side-wall friction bring k > 1 back and the cap "
+    "moves (16-24 %); see "
+    "docs/paper-comparison.md"))
 def test_three_zones_around_the_cylinder(eps_cp_pair):
     """The paper's Fig. 5 with the paper's model: a stagnant cap above the obstacle (nonzero
     area and height), a slip-shear band beside with the velocity peak k > 1 (eq. 10), a
@@ -179,9 +180,9 @@ def test_sub_filter_excess_takes_the_clump_apart(eps_cp_pair):
     ~14 parcels per node (half on walls) takes single frames' maxima over ~1000 nodes to
     0.8-1.3 (the paper's model: mean 1.16, measured).  Without packing.eps_sub, parcels the
     Coulomb stress stops on the rough cylinder pile up at single nodes while the 4 mm-filtered
-    field stays at 0.65: the monitor climbs from 0.8 to 2.65 over the run (measured mean
-    2.63), the control that shows the test can fail; with eps_sub = 0.8 it stays at noise level
-    (measured 0.94)."""
+    field stays at 0.65: the monitor climbs over the run to 3.9 (measured mean 3.89; 2.63 when
+    the friction acted before the packing), the control that shows the test can fail; with
+    eps_sub = 0.8 it stays at noise level (measured 1.02, seeds 1 and 2 with mu_wall 0.35)."""
     (_, clump), (_, fixed) = eps_cp_pair["coulomb_filtered_only"], eps_cp_pair["coulomb"]
     c, f = clump["over_packing"], fixed["over_packing"]
     print(f"\nover-packing monitor, mean of the frames' max eps_raw: Coulomb {c}, with eps_sub "
@@ -191,16 +192,17 @@ def test_sub_filter_excess_takes_the_clump_apart(eps_cp_pair):
     assert f["frames"] >= 10 and c["frames"] >= 10
 
 
-def test_coulomb_stress_slows_the_cap(eps_cp_pair):
+def test_coulomb_stress_brings_the_cap_near_rest(eps_cp_pair):
     """The frictional extension's gain, against the paper's model as the control (the same
     case, seed and window): the beads' rate-independent Coulomb yield (frictional.model =
-    coulomb, phi_f = 25 deg, rough obstacle, packing.eps_sub = 0.8) slows the cap on the
-    cylinder, the slowest field cell on its top, from 55 % of v_far to 19-25 % (measured in
-    three realisations, seeds 1 and 2 and this fixture's feed at 0.60 - 0.05: 0.194, 0.206,
-    0.253 against the paper's model's 0.548; 0.512 with eps_sub), and a separation zone appears
-    below (18.75-25 mm^2), with k > 1 kept (1.163-1.165).  The bound, 0.6 x the control
-    (0.33), lies 0.08 above the least slowed of them, more than the three's spread (0.06).
-    What it does not give: the paper's stagnant zone (no cell below 5 %; see
+    coulomb, phi_f = 25 deg, rough obstacle, packing.eps_sub = 0.8), applied after the packing
+    (fempic.simulation, step 6), slows the cap on the cylinder, the slowest field cell on its
+    top, from 55 % of v_far to 7-10 % (measured: this fixture 0.098, k 0.955, m_dot 72.3;
+    probes of the same case averaging from 0.25 s, seeds 1 and 2: 0.086 and 0.070, k 0.954
+    and 0.968), and a separation zone appears below.  The bound, 0.3 x the control (0.164), lies
+    above the slowest cap any earlier form of the extension reached without a lump (0.194:
+    the friction before the packing, which the packing's isotropic correction undid, 19-25 %).
+    What it costs: the bed moves as a plug and the slip-shear peak goes (k 0.95-0.98; see
     test_three_zones_around_the_cylinder).  docs/paper-comparison.md."""
     (_, s0), (_, s1) = eps_cp_pair[0.60], eps_cp_pair["coulomb"]
     c0, c1 = s0["zones"]["stagnant"]["v_min_frac"], s1["zones"]["stagnant"]["v_min_frac"]
@@ -208,9 +210,8 @@ def test_coulomb_stress_slows_the_cap(eps_cp_pair):
           f"(k {s1['k']:.3f}); coulomb zones {s1['zones']['stagnant']}, separation "
           f"{s1['zones']['separation']['area']:.3g} m^2, m_dot {s0['mass_flux']:.1f} -> "
           f"{s1['mass_flux']:.1f}")
-    assert c1 < 0.6 * c0
+    assert c1 < 0.3 * c0
     assert s1["zones"]["separation"]["area"] > 0, s1["zones"]["separation"]
-    assert s1["k"] > 1, s1["k_detail"]
 
 
 def test_m_dot_rises_with_eps_cp(eps_cp_pair):
