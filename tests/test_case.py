@@ -111,6 +111,9 @@ BAD = [
     ("geometry.width=-0.1", r"geometry\.width = -0\.1: must be > 0"),
     ("observe.lines_y=[0.05,0.5]", r"observe\.lines_y = \[0\.05, 0\.5\]: every line must lie"),
     ("observe.lines_y=[]", r"observe\.lines_y = \[\]: must be a non-empty list"),
+    ("observe.field_cell=0.05", r"observe\.field_cell = 0\.05: must be <= geometry\.width"),
+    ("observe.field_cell=-0.001", r"observe\.field_cell = -0\.001: must be >= 0"),
+    ("frictional.mu_wall=0.3", r"frictional\.mu_wall = 0\.3: unknown key"),   # model none
     ("stress.ps=8", r"stress\.ps = 8: unknown key.*did you mean stress\.p_s"),
     ("particle.eps_cp=0.6", r"particle\.eps_cp = 0\.6: unknown section \[particle\]"),
     ("solver.foo.ksp_type=cg", r"solver\.foo = .*unknown key.*momentum, pressure"),

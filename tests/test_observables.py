@@ -1,5 +1,7 @@
 """Observables against analytic references: binned profiles, depth averaging, eq. 10-13, zones,
 quasi-steady detection, mass flux."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy import integrate, stats
@@ -243,3 +245,17 @@ def test_plots_write_pngs_of_the_figure_size(tmp_path):
     assert png_size(out["s"]) == (13 * plots.DPI, 4 * plots.DPI)
     assert png_size(out["t"]) == (7 * plots.DPI, int(3.5 * plots.DPI))
     assert png_size(out["f"])[0] == png_size(out["e"])[0] == 6 * plots.DPI
+
+
+def test_field_cell_sets_the_zones_grid():
+    """observe.field_cell is the cell of the field the zones are read on; 0 (the default)
+    keeps max(bin_width, mesh.size), 2.5 mm on the reduced case."""
+    from mpi4py import MPI
+    from fempic.case import load_case
+    from fempic.run import Observer
+    small = Path(__file__).resolve().parents[1] / "demos" / "cases" / "cylinder_small.toml"
+    default = Observer(load_case(small), MPI.COMM_SELF).field
+    fine = Observer(load_case(small, ["observe.field_cell=0.00125"]), MPI.COMM_SELF).field
+    assert (default.dx, default.nx, default.ny) == (pytest.approx(0.0025), 16, 40)
+    assert (fine.dx, fine.dy, fine.nx, fine.ny) == (pytest.approx(0.00125),
+                                                    pytest.approx(0.00125), 32, 80)
