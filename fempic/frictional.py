@@ -21,8 +21,9 @@ reaches sin(phi_f) times the normal stress.  Selected by ``frictional.model``:
   (:class:`CoulombPlastic`, eqs C1, C2: augmented-Lagrangian iterations): a region whose
   stress stays below yield is rigid, without creep.
 
-Time integration (fempic.simulation step 3, on the predicted velocity v* before the move):
-the parcels' momentum is deposited on P1, with the weights w_p = m_p (1 + D_p dt) that the
+Time integration (fempic.simulation step 6, on the velocity v* after this step's packing
+correction, with its phi; the parcels then move by dt times the change): the parcels'
+momentum is deposited on P1, with the weights w_p = m_p (1 + D_p dt) that the
 implicit drag gives every correction (as the packing and the side-wall friction do),
 rho_w = sum phi_i w_p / V_i and j_w = sum phi_i w_p v*_p / V_i.  The frictional momentum
 balance over the step is backward Euler in u, with mu_f lagged (its strain rate from the
