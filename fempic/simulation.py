@@ -44,7 +44,7 @@ One step, dt, in the order the data flows (paper eqs 1-9):
    so, applied after the friction, it undid the rigidity of a region below yield: on the
    reduced case's cylinder the friction held the cap and the packing pushed it about at
    0.38 v_far each step, a cap that circulated at 19-25 % of v_far (docs/models.md,
-   "Frictional stress: where in the step");
+   "Frictional shear stress", "Where in the step");
 7. **parcels -> mesh**: eps_p, so eps_g = 1 - eps_p, and the particle volume flux eps_p v_p,
    whose divergence is d(eps_g)/dt in the gas continuity equation;
 8. **gas step** (fempic.gas), without convection: in the dense regime the gas inertia
