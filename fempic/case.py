@@ -154,7 +154,8 @@ _FRICTION_ANGLE = CoeffSpec(default=25.0, lo=0.0, hi=90.0, lo_open=True, hi_open
                                 "sin(phi_f) tau_p; fempic.frictional)")
 _NO_SLIP = CoeffSpec(kind="str", default="obstacle",
                      choices=("obstacle", "walls", "obstacle+walls", "none"),
-                     doc="rough boundaries (u = 0 for the frictional solve): "
+                     doc="rough boundaries (u = 0 for the frictional solve, or Coulomb "
+                         "wall friction with coulomb's mu_wall): "
                          "obstacle | walls | obstacle+walls | none")
 
 #: the packing's sub-filter excess (fempic.stress, "Sub-filter excess"); 0 = off
