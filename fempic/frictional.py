@@ -303,7 +303,7 @@ class CoulombPlastic(_FrictionBase):
             self._nb = N[self._wb] / np.linalg.norm(N[self._wb], axis=1)[:, None]
         self._sb = np.zeros((len(self._wb), gd))
         self._mub = np.zeros((len(self._wb), gd))
-        self._pv = np.empty(self.proj.n_local)
+        self._has_wall = mesh.comm.allreduce(len(self._wb)) > 0
 
     def _boundary_operator(self, A):
         """Add M_b (r_b P_b + kappa n_b n_b^T) to the blocks of the wall nodes (C3)."""
@@ -317,15 +317,20 @@ class CoulombPlastic(_FrictionBase):
                                     addv=PETSc.InsertMode.ADD_VALUES)
         A.assemble()
 
-    def _wall_step(self, rb):
-        """The slip and multiplier updates of (C3) from the current u; returns the squared
-        residual and slip norms sum_b M_b |.|^2 (owned nodes)."""
+    def _wall_yield(self):
+        """mu_wall phi_b at the wall nodes (phi of this step, in V's node order)."""
+        p = np.empty(self.proj.n_local)
+        p[self.perm] = self.p.x.array
+        return self.mu_wall * np.maximum(p[self._wb], 0.0)
+
+    def _wall_step(self, rb, tau_w):
+        """The slip and multiplier updates of (C3) from the current u, tau_w the wall yield
+        stress per node; returns the squared residual and slip norms sum_b M_b |.|^2 (owned
+        nodes)."""
         gd = self.gdim
         ub = self.u.x.array.reshape(-1, gd)[self._wb]
         n = self._nb
         ut = ub - np.einsum("bi,bi->b", ub, n)[:, None] * n
-        self._pv[self.perm] = self.p.x.array
-        tau_w = self.mu_wall * np.maximum(self._pv[self._wb], 0.0)
         xi = ut + self._mub / rb
         mag = np.linalg.norm(xi, axis=1)
         self._sb = np.maximum(0.0, 1.0 - tau_w / np.maximum(rb * mag, 1e-300))[:, None] * xi
@@ -365,8 +370,9 @@ class CoulombPlastic(_FrictionBase):
         gd = self.gdim
         base = jw * (self._m / dt)[:, None]
         b = compat.petsc_vector(self.rhs)
-        wall = self.mu_wall is not None and comm.allreduce(len(self._wb)) > 0
+        wall = self.mu_wall is not None and self._has_wall
         rb = r / self.h
+        tau_w = self._wall_yield() if wall else None
         for it in range(1, self.max_it + 1):
             compat.assemble_vector(self._L, b)
             compat.ghost_update_add(b)
@@ -386,7 +392,7 @@ class CoulombPlastic(_FrictionBase):
             self.lam.x.array[:] += r * res.ravel()
             done = self._l2_sq(res) <= self.tol ** 2 * max(self._l2_sq(D), 1e-300)
             if wall:            # the wall slip has converged too (relative, in its own norm)
-                w_res, w_ut = (comm.allreduce(v) for v in self._wall_step(rb))
+                w_res, w_ut = (comm.allreduce(v) for v in self._wall_step(rb, tau_w))
                 done = done and w_res <= self.tol ** 2 * max(w_ut, 1e-300)
             if done:
                 break
