@@ -5,7 +5,9 @@
     fempic synthesize CASE.toml [--effect NAME=VALUE ...] [--set K=V ...] [--noise REL]
                       [--seed N] -o DATA.csv
     fempic compare CASE.toml --measured DATA.csv [--set K=V ...] [--out DIR]
-    fempic diagnose CASE.toml --measured DATA.csv [--set K=V ...] [--out DIR]
+    fempic diagnose CASE.toml --measured DATA.csv [--set K=V ...] [--candidates N1,N2,...]
+                    [--hold-out Y1,Y2] [--refine N] [--max-runs N] [--runs RUNS]
+                    [--out DIR]
     fempic sweep CASE.toml --param KEY --values V1,V2,... [--measured DATA.csv] [--out DIR]
     fempic sensitivity CASE.toml [--params K1,K2,...] [--rel 0.05] [--out DIR]
     fempic calibrate CASE.toml (--target M | --measured DATA.csv) [--param outlet.width]
@@ -26,7 +28,8 @@ and per command (see each sub-parser's help): run -> fempic.simulation.run_case(
 (or fempic.run.run_case when fempic.simulation has none);
 synthesize -> fempic.diagnosis.synthesize_cmd(args) (args.effects: dict name -> value,
 args.noise, args.seed, args.output); compare / diagnose -> fempic.diagnosis.compare_cmd /
-diagnose_cmd (args.measured: list of paths, args.piv_offset, args.piv_scale, args.piv_flip_y);
+diagnose_cmd (args.measured: list of paths, args.piv_offset, args.piv_scale, args.piv_flip_y;
+diagnose also args.candidates, args.hold_out, args.refine, args.max_runs, args.runs);
 sweep -> fempic.study.sweep_cmd (args.param, args.values: list, args.measured);
 sensitivity -> fempic.study.sensitivity_cmd (args.params: list of dotted keys, args.rel);
 calibrate -> fempic.calibration.calibrate_cmd (args.target, args.param, args.x0, args.x1,
@@ -147,6 +150,21 @@ def build_parser() -> argparse.ArgumentParser:
                                         "measure the gain")
     _add_common(p)
     _add_measured(p)
+    p.add_argument("--candidates", type=lambda s: [k.strip() for k in s.split(",") if k.strip()],
+                   default=None, metavar="N1,N2,...",
+                   help="effect names to try as causes (default: every one that applies)")
+    p.add_argument("--hold-out", type=lambda s: [float(v) for v in s.split(",") if v.strip()],
+                   default=None, metavar="Y1,Y2,...",
+                   help="heights (m) of the measured lines the fit must not use (default: every "
+                        "second line; with one line, m_dot)")
+    p.add_argument("--refine", type=int, default=3, metavar="N",
+                   help="refine the N best parameter/physics candidates with real runs (default 3)")
+    p.add_argument("--max-runs", type=int, default=4, metavar="N",
+                   help="at most N refining runs per candidate (default 4)")
+    p.add_argument("--runs", type=Path, default=None, metavar="RUNS",
+                   help="directory of the diagnosis' runs (default DIR/runs); runs of the same "
+                        "case found there are reused, so diagnoses of several data sets can "
+                        "share them")
 
     p = sub.add_parser("sweep", help="vary one case key over values (a parameter study)")
     _add_common(p)

@@ -1,74 +1,64 @@
-"""Simulation against measured data: synthetic measurements and the comparison.
+r"""Simulation against measured data: synthetic measurements, the comparison, the diagnosis.
 
-`fempic synthesize` runs a case with named effects switched on and samples it as the rig's
-camera does (lateral profiles binned like PIV windows, fempic.observables), with relative noise:
-a measured-data file whose truth is known.  `fempic compare` runs a case at the measured lines
-and reports how far it is from the data: Delta (eq. 13) per line and over all points, and the
-relative deviation of m_dot.  Nothing in the time loop knows about either: they drive
-fempic.run.run_case and read fempic.measured files.
+`fempic synthesize` runs a case with named effects switched on (fempic.effects) and samples it
+as the rig's camera does (lateral profiles binned like PIV windows, fempic.observables), with
+relative noise: a measured-data file whose truth is known.  `fempic compare` runs a case at the
+measured lines and reports how far it is from the data: Delta (eq. 13) per line and over all
+points, and the relative deviation of m_dot.  `fempic diagnose` names what the simulation gets
+wrong: every effect of fempic.effects that applies to the case is a candidate cause, each is
+fitted to part of the data, ranked, and the winner's gain is measured on the part the fit did
+not use.  Nothing in the time loop knows about any of this: they drive fempic.study's runs and
+read fempic.measured files.
 
-Effect names (interfaces.md): parameter mis-sets use the case key's last part and the true
-value, `eps_cp=0.62`, `p_s=8`, `beta=4`, `r_n=0.5`, `r_t=0.5`, `diameter=9e-5`.  Physics
-extensions switch a term of the solver on with its parameter: `side_wall_friction=MU_W`
-(walls.mu_w, fempic.friction) and `frictional_stress=PHI_F` (the Coulomb shear stress of the
-bed with internal friction angle PHI_F in degrees: frictional.model = "coulomb",
-frictional.angle_deg, fempic.frictional).
+The diagnosis, step by step (``diagnose``):
+
+1. The measured points: the lines of the data are split, every second line (by height, from
+   the second) held out; the fit uses the others and m_dot.  With one line only, m_dot is held
+   out instead.
+2. The noise (`Metric`): each point has the camera's error (the data's vy_err; 0 if absent)
+   and the simulation's point noise s_sim (the relative rms difference of the base run and the
+   base run with another seed, over sqrt 2); the simulation's flux level is one correlated
+   mode known to s_level (the base run's batch-means error of m_dot, relative):
+   C = diag(vy_err^2 + (s_sim v)^2) + g g', g = s_level (v, m_dot); chi^2 = r' C^-1 r.
+3. Runs: the base case, its re-seed, and for each solver candidate (parameter or physics) one
+   probe run at Effect.probe(q0), side by side on the cores.  A solver candidate is scored
+   first on the straight line through its two runs (the linear response, fitted in closed
+   form, in log q for log-scaled parameters); a measurement candidate is exact and needs no
+   run: eq. (M1) applied to the base run's profiles, minimised over its parameter.
+4. The `refine` best solver candidates are refined: the profile is modelled piecewise-linearly
+   in q through all of the candidate's runs, chi^2 minimised on that model (grid, then
+   scipy.optimize.minimize_scalar), the case run at the minimum, until the minimum lands
+   within 3 % of the range of a run already made (or `max_runs` runs).  A refined candidate's
+   chi^2 and Delta are those of its best real run.
+5. Decision, on chi^2 / B (B = max(1, chi^2_best / dof), the Birge ratio: the noise scaled up
+   when the best fit is worse than the errors say): the best candidate is the cause if it
+   lowers chi^2 below the base case's by more than chi2.isf(0.01 / N, 1) (N candidates: the
+   1 % level of the best of N one-parameter fits, Bonferroni), else the cause is "none";
+   candidates within chi2.ppf(0.95, 1) = 3.84 of the best are ``confounded_with`` it.
+6. stderr of the fitted value (`_stderr`): from the local slope of the profile in q, and the
+   shift one run's own noise would cause, at the base and at the cause's fitted value (its
+   best run re-seeded).
+7. The gain: Delta (eq. 13) of the base and of the cause's fitted model against all measured
+   points, and against the held-out points only (held_out_delta_*), in diagnosis.json;
+   diagnosis.md says it in words; diagnosis.png shows the profiles, candidates.png the scores.
 """
 from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
 
 import numpy as np
 from mpi4py import MPI
 
 from fempic import observables as obs
 from fempic.case import CaseError, apply_overrides
+from fempic.effects import (EFFECTS, apply_effects, camera_sample, camera_view, case_value,
+                            split_effects)
 from fempic.measured import load_measured, write_measured
 
-#: parameter effects: name -> dotted case key
-PARAMETER_EFFECTS = {"eps_cp": "particles.eps_cp", "p_s": "stress.p_s", "beta": "stress.beta",
-                     "r_n": "walls.r_n", "r_t": "walls.r_t", "diameter": "particles.diameter"}
-#: physics extensions: name -> the case key of its parameter (the term is off at 0)
-PHYSICS_EFFECTS = {"side_wall_friction": "walls.mu_w",
-                   "frictional_stress": "frictional.angle_deg"}
-#: what switches a physics extension on, besides its parameter (a model selection)
-_SWITCH_ON = {"frictional_stress": {"frictional.model": "coulomb", "packing.eps_sub": 0.8}}
-EFFECTS = {**PARAMETER_EFFECTS, **PHYSICS_EFFECTS}
-
-
-def apply_effects(case, effects):
-    """The case with each named effect set to its true value (CaseError for unknown names);
-    a physics extension at 0 stays off."""
-    over = {}
-    for name, value in effects.items():
-        if name not in EFFECTS:
-            raise CaseError(f"--effect {name}={value!r}: unknown effect; "
-                            f"allowed: {', '.join(EFFECTS)}")
-        if name in _SWITCH_ON:
-            if value == 0:
-                continue
-            over.update(_SWITCH_ON[name])
-        over[EFFECTS[name]] = value
-    return apply_overrides(case, over) if over else case
-
-
-def camera_sample(rows, mass_flux, noise, rng):
-    """Measured-data columns and metadata from profile rows, with relative Gaussian noise.
-
-    Each bin's vy becomes vy (1 + noise N(0,1)) and carries vy_err = noise |vy|; m_dot the same.
-    Bins the camera saw no parcels in (NaN) are left out, as PIVlab leaves out empty windows.
-    """
-    ok = [r for r in rows if np.isfinite(r["vy"])]
-    y = np.array([r["y"] for r in ok])
-    x = np.array([r["x"] for r in ok])
-    vy = np.array([r["vy"] for r in ok])
-    vx = np.array([r["vx"] for r in ok])
-    vy_n = vy * (1.0 + noise * rng.standard_normal(vy.size))
-    vx_n = vx + noise * np.abs(vy) * rng.standard_normal(vx.size)
-    m = mass_flux * (1.0 + noise * rng.standard_normal())
-    cols = {"y": y, "x": x, "vy": vy_n, "vy_err": noise * np.abs(vy), "vx": vx_n}
-    meta = {"mass_flux": float(m), "mass_flux_err": float(noise * abs(mass_flux)),
-            "source": "fempic synthesize"}
-    return cols, meta
-
+__all__ = ["apply_effects", "camera_sample", "compare", "diagnose", "synthesize_cmd",
+           "compare_cmd", "diagnose_cmd"]
 
 def compare(rows, mass_flux, measured):
     """Deviation of simulated profile rows (and m_dot) from measured data.
@@ -111,6 +101,7 @@ def _rows(out):
 
 def synthesize_cmd(args):
     """`fempic synthesize`: a run with effects, sampled like the camera, noise added."""
+    _, camera = split_effects(args.effects)
     case = apply_effects(args.case, args.effects)
     import tempfile
     from pathlib import Path
@@ -118,7 +109,7 @@ def synthesize_cmd(args):
         summary = _run(case, Path(tmp))
         if MPI.COMM_WORLD.rank == 0:
             cols, meta = camera_sample(_rows(Path(tmp)), summary["mass_flux"], args.noise,
-                                       np.random.default_rng(args.seed))
+                                       np.random.default_rng(args.seed), camera=camera)
             meta["effects"] = ",".join(f"{k}={v}" for k, v in args.effects.items()) or "none"
             write_measured(args.output, cols, meta)
     return 0
@@ -140,4 +131,439 @@ def compare_cmd(args):
         plots.plot_profiles(_rows(args.out), meas, args.out / "compare.png")
         print(f"Delta (eq. 13) = {result['delta']:.3f}; m_dot sim {summary['mass_flux']:.1f} vs "
               f"measured {meas.mass_flux} kg/(m^2 s); {args.out / 'compare.json'}")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# The diagnosis
+# ----------------------------------------------------------------------------------------------
+
+CAUSE_P = 0.01                  # a cause must beat chance at this level over all candidates
+CONFOUND_CHI2 = 3.841           # scipy.stats.chi2.ppf(0.95, 1): indistinguishable from the best
+
+
+class Points:
+    """The measured points of a diagnosis, flattened: y, x, v (vy), err (the camera's vy_err,
+    0 if the data have none), line (index of the point's line), fit (bool: used by the fit);
+    m_dot, m_dot_err and m_fit (whether m_dot is in the fit)."""
+
+    def __init__(self, measured, hold_out=None):
+        lines = measured.lines()
+        if not lines:
+            raise ValueError("the measured data have no points")
+        ys = [y for y, _ in lines]
+        if hold_out is None:
+            hold = set(range(1, len(ys), 2))
+        else:
+            hold = {int(np.argmin([abs(y - h) for y in ys])) for h in hold_out}
+            bad = [h for h in hold_out if min(abs(y - h) for y in ys) > 1e-6]
+            if bad:
+                raise ValueError(f"--hold-out {bad}: no measured line there (lines {ys})")
+            if len(hold) == len(ys):
+                raise ValueError(f"--hold-out {list(hold_out)}: every line held out; the fit "
+                                 "needs at least one")
+        cat = lambda name, fill=np.nan: np.concatenate(
+            [c[name] if name in c else np.full(c["x"].size, fill) for _, c in lines])
+        self.y, self.x, self.v = cat("y"), cat("x"), cat("vy")
+        self.err = np.nan_to_num(cat("vy_err", 0.0), nan=0.0)
+        self.line = np.concatenate([np.full(c["x"].size, i) for i, (_, c) in enumerate(lines)])
+        self.fit = ~np.isin(self.line, sorted(hold))
+        self.ys = ys
+        self.held_ys = [ys[i] for i in sorted(hold)]
+        self.m_dot = measured.mass_flux
+        self.m_dot_err = measured.mass_flux_err or 0.0
+        self.m_fit = self.m_dot is not None and bool(hold)
+
+
+def profiles_of(run_dir):
+    """{y: (x, vy)} of a run directory's profiles.csv, each line sorted by x."""
+    from fempic.measured import read_measured
+    d = read_measured(Path(run_dir) / "profiles.csv")
+    out = {}
+    for y in np.unique(np.round(d.y, 9)):
+        sel = np.abs(d.y - y) < 1e-9
+        o = np.argsort(d.x[sel])
+        out[float(y)] = (d.x[sel][o], d.vy[sel][o])
+    return out
+
+
+def sample(profiles, pts, camera=None):
+    """The simulated v at the measured points: each line's profile seen through eq. (M1) with
+    the camera effects `camera` (none: linear interpolation between bins)."""
+    kw = dict(scale=1.0, offset=0.0, window=0.0)
+    kw.update({k[4:]: v for k, v in (camera or {}).items()})
+    out = np.full(pts.v.shape, np.nan)
+    for i, y in enumerate(pts.ys):
+        ysim = min(profiles, key=lambda v: abs(v - y))
+        if abs(ysim - y) > 1e-6:
+            raise ValueError(f"measured line y = {y} m has no simulated line "
+                             f"(lines {sorted(profiles)})")
+        sel = pts.line == i
+        out[sel] = camera_view(*profiles[ysim], pts.x[sel], **kw)
+    return out
+
+
+class Model:
+    """A model's prediction at the points: v (array) and m_dot."""
+
+    def __init__(self, v, m_dot):
+        self.v, self.m_dot = np.asarray(v, float), float(m_dot)
+
+
+class Metric:
+    """The noise model of a diagnosis and its chi^2 over the fit points (and m_dot, where the
+    fit uses it):
+
+        C = diag(err_i^2 + (s_sim v_i)^2)  +  g g',     g = s_level (v_1, ..., v_n, m_dot)
+
+    err_i the camera's error, s_sim the simulation's relative point noise (base vs re-seed),
+    and g the simulation's flux level, known only to s_level (the base run's batch-means
+    error of m_dot, relative): every velocity and m_dot scale with it together, so this part of
+    the noise is one correlated mode, not n independent ones (without it, any candidate that
+    shifts the level by 1 % "explains" noise).  chi^2 = r' C^-1 r by Sherman-Morrison.  A point
+    the model has no value at (NaN) counts as a 100 % deviation.
+    """
+
+    def __init__(self, pts, s_sim, s_sim_m, s_level, mask=None):
+        self.pts, self.mask = pts, (pts.fit if mask is None else mask)
+        self.m_on = mask is None and pts.m_fit
+        v = pts.v[self.mask]
+        d = pts.err[self.mask] ** 2 + (s_sim * v) ** 2
+        g = s_level * v
+        if self.m_on:
+            d = np.append(d, pts.m_dot_err ** 2 + (s_sim_m * pts.m_dot) ** 2)
+            g = np.append(g, s_level * pts.m_dot)
+        self.d, self.g = d, g
+        self._gg = 1.0 + float(np.sum(g * g / d))
+
+    def vec(self, model, nan=None):
+        """The model's deviation from the data, model - measured, as the metric's vector (where
+        the model has no value: the measured value, a 100 % deviation, or `nan` if given)."""
+        p = self.pts
+        miss = p.v[self.mask] if nan is None else np.full(p.v[self.mask].shape, nan)
+        r = np.where(np.isfinite(model.v[self.mask]), model.v[self.mask] - p.v[self.mask], miss)
+        return np.append(r, model.m_dot - p.m_dot) if self.m_on else r
+
+    def dot(self, a, b):
+        """a' C^-1 b."""
+        a, b = np.nan_to_num(a), np.nan_to_num(b)
+        ga, gb = np.sum(self.g * a / self.d), np.sum(self.g * b / self.d)
+        return float(np.sum(a * b / self.d) - ga * gb / self._gg)
+
+    def chi2(self, model):
+        r = self.vec(model)
+        return self.dot(r, r)
+
+
+def _delta(model, pts, mask):
+    return obs.delta(model.v[mask], pts.v[mask])["delta"]
+
+
+def _linear_fit(m0, m1, metric):
+    """a minimising chi^2 of m0 + a (m1 - m0) (closed form), and the information d'C^-1 d."""
+    d = metric.vec(m1) - metric.vec(m0)
+    r = -metric.vec(m0)
+    den = metric.dot(d, d)
+    return (metric.dot(d, r) / den if den > 0 else 0.0), den
+
+
+def _interp_model(evals, u):
+    """The piecewise-linear model in u through the runs evals = [(u_j, Model_j)] (sorted by u),
+    extrapolated linearly from the two end runs."""
+    us = np.array([e[0] for e in evals])
+    j = int(np.clip(np.searchsorted(us, u) - 1, 0, len(us) - 2))
+    (ua, ma), (ub, mb) = evals[j], evals[j + 1]
+    t = (u - ua) / (ub - ua)
+    return Model(ma.v + t * (mb.v - ma.v), ma.m_dot + t * (mb.m_dot - ma.m_dot))
+
+
+def _minimise_1d(f, lo, hi, n_grid=201):
+    """argmin of f on [lo, hi]: the best of a grid, polished by bounded Brent (scipy)."""
+    from scipy.optimize import minimize_scalar
+    g = np.linspace(lo, hi, n_grid)
+    vals = np.array([f(u) for u in g])
+    i = int(np.argmin(vals))
+    a, b = g[max(i - 1, 0)], g[min(i + 1, n_grid - 1)]
+    if b > a:
+        r = minimize_scalar(f, bounds=(a, b), method="bounded", options={"xatol": 1e-6 * (hi - lo)})
+        if r.fun < vals[i]:
+            return float(r.x), float(r.fun)
+    return float(g[i]), float(vals[i])
+
+
+def _stderr(effect, u_best, evals, metric, birge, seed_dev):
+    """sigma of the fitted value, from the local slope J = dv/du of the runs bracketing u_best
+    (least squares in u in the metric C^-1):
+
+        data part   sigma_d^2 = B / (J' C^-1 J)          (the points' errors, Birge-scaled)
+        seed part   sigma_s   = |J' C^-1 delta| / (J' C^-1 J)   (the shift of u that a run's
+                    own noise, delta = (reseed - run) / sqrt 2, would cause; the largest of the
+                    pairs in seed_dev: the base's, and the cause's at its fitted value)
+
+    and sigma_u^2 = sigma_d^2 + sigma_s^2, in the value's units (times q for log-scaled)."""
+    if len(evals) < 2:
+        return float("nan")
+    us = np.array([e[0] for e in evals])
+    j = int(np.clip(np.searchsorted(us, u_best) - 1, 0, len(us) - 2))
+    (ua, ma), (ub, mb) = evals[j], evals[j + 1]
+    # points where either run has no value (the obstacle's bins moving in or out) carry no
+    # slope: their 100 % deviations jump, they do not vary
+    both = metric.vec(ma, nan=np.nan) - metric.vec(mb, nan=np.nan)
+    J = np.where(np.isfinite(both), metric.vec(mb) - metric.vec(ma), 0.0) / (ub - ua)
+    info = metric.dot(J, J)
+    proj = max(abs(metric.dot(J, dev)) for dev in seed_dev)
+    if info <= 0:
+        return float("inf")
+    s_u = math.sqrt(birge / info + (proj / info) ** 2)
+    return effect.from_u(u_best) * s_u if effect.log else s_u
+
+
+def solver_candidates(case, names=None):
+    """{name: q0} of the parameter and physics effects that apply to the case (names: a subset)."""
+    out = {}
+    for n, e in EFFECTS.items():
+        if e.kind == "measurement" or (names is not None and n not in names):
+            continue
+        q0 = case_value(case, n)
+        if q0 is not None:
+            out[n] = q0
+    return out
+
+
+def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3, max_runs=4,
+             runs_dir=None, log=print):
+    """The diagnosis of `case` against `measured` (MeasuredData); runs go to runs_dir (default
+    out/runs), where earlier runs of the same cases are reused.  run(case,
+    dir) -> run_summary (fempic.study.runner); names: the candidates to try (default all that
+    apply); refine: how many solver candidates are refined; max_runs: runs per refined
+    candidate beyond its probe.  Returns the diagnosis.json dict (interfaces.md)."""
+    from fempic import study
+    if names is not None:
+        unknown = [n for n in names if n not in EFFECTS]
+        if unknown:
+            raise CaseError(f"--candidates {','.join(unknown)}: unknown; allowed: "
+                            f"{', '.join(EFFECTS)}")
+    run = run or study.runner(reuse=True)
+    out = Path(out)
+    runs_dir = Path(runs_dir) if runs_dir is not None else out / "runs"
+    pts = Points(measured, hold_out)
+    case = apply_overrides(case, {"observe.lines_y": sorted({round(y, 9) for y in pts.ys})})
+    cands = solver_candidates(case, names)
+
+    # 1-2. base, re-seed, one probe per solver candidate (in parallel where cores allow)
+    jobs = [(case, runs_dir / "base"),
+            (apply_overrides(case, {"particles.seed": case.particles.seed + 1}),
+             runs_dir / "base_seed2")]
+    probes = {}
+    for n, q0 in cands.items():
+        q1 = EFFECTS[n].probe(q0)
+        probes[n] = q1
+        jobs.append((apply_effects(case, {n: q1}), runs_dir / f"{n}={q1:.6g}"))
+    todo = [j for j in jobs if study.cached(*j) is None]      # earlier runs are reused
+    if MPI.COMM_WORLD.size == 1:
+        study.run_many(todo, log=log)       # worker processes, as many at once as cores
+    else:
+        for c, d in todo:                   # under mpirun: one after the other on all ranks
+            run(c, d)
+    sums = [MPI.COMM_WORLD.bcast(study.cached(c, d) if MPI.COMM_WORLD.rank == 0 else None)
+            for c, d in jobs]
+    models = [Model(sample(profiles_of(d), pts), r["m_dot"]) for (c, d), r in zip(jobs, sums)]
+    base, reseed = models[0], models[1]
+    ok = np.isfinite(base.v) & np.isfinite(reseed.v) & (pts.v != 0)
+    s_sim = float(np.sqrt(np.mean(((base.v[ok] - reseed.v[ok]) / pts.v[ok]) ** 2) / 2))
+    s_sim_m = abs(base.m_dot - reseed.m_dot) / math.sqrt(2) / (pts.m_dot or 1.0)
+    m_err = sums[0].get("m_dot_err")
+    s_level = (m_err / base.m_dot if m_err is not None and np.isfinite(m_err) and base.m_dot > 0
+               else s_sim_m)
+    metric = Metric(pts, s_sim, s_sim_m, s_level)
+    seed_dev = (metric.vec(reseed) - metric.vec(base)) / math.sqrt(2)
+    chi2 = metric.chi2
+    chi2_0 = chi2(base)
+    n_fit = int(pts.fit.sum()) + int(pts.m_fit)
+
+    results = {}
+    # measurement candidates: exact, on the base run's profiles
+    base_prof = profiles_of(jobs[0][1])
+    for n, e in EFFECTS.items():
+        if e.kind != "measurement" or (names is not None and n not in names):
+            continue
+        def f(u, n=n, e=e):
+            return chi2(Model(sample(base_prof, pts, {n: e.from_u(u)}), base.m_dot))
+        u_best, c2 = _minimise_1d(f, *e.u_bounds())
+        q = e.from_u(u_best)
+        m = Model(sample(base_prof, pts, {n: q}), base.m_dot)
+        h = 1e-3 * (e.u_bounds()[1] - e.u_bounds()[0])
+        evals = [(u_best - h, Model(sample(base_prof, pts, {n: e.from_u(u_best - h)}),
+                                    base.m_dot)),
+                 (u_best + h, Model(sample(base_prof, pts, {n: e.from_u(u_best + h)}),
+                                    base.m_dot))]
+        results[n] = dict(value=q, chi2=c2, model=m, evals=evals, u=u_best, refined="exact",
+                          runs=0)
+    # solver candidates, stage 1: the straight line through base and probe
+    for k, (n, q0) in enumerate(cands.items()):
+        e, m1 = EFFECTS[n], models[2 + k]
+        u0, u1 = float(e.to_u(q0)), float(e.to_u(probes[n]))
+        a, _ = _linear_fit(base, m1, metric)
+        lo_u, hi_u = e.u_bounds()
+        u = float(np.clip(u0 + a * (u1 - u0), lo_u, hi_u))
+        evals = sorted([(u0, base), (u1, m1)], key=lambda t: t[0])
+        mlin = _interp_model(evals, u)
+        results[n] = dict(value=e.from_u(u), chi2=chi2(mlin), model=mlin,
+                          evals=evals, u=u, refined=False, runs=1)
+    # stage 2: refine the best solver candidates with real runs
+    order = sorted(cands, key=lambda n: results[n]["chi2"])[:max(0, refine)]
+
+    def one(n):
+        return _refine(n, results[n], case, pts, metric, runs_dir, run, max_runs, log)
+    if MPI.COMM_WORLD.size == 1:        # serial: the candidates' runs side by side (threads)
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(max_workers=study.workers_for(len(order))) as pool:
+            refined = list(pool.map(one, order))
+    else:
+        refined = [one(n) for n in order]
+    results.update(zip(order, refined))
+
+    # 4. decision
+    best = min(results, key=lambda n: results[n]["chi2"]) if results else None
+    dof = max(1, n_fit - 1)
+    birge = max(1.0, results[best]["chi2"] / dof) if best else 1.0
+    # the best of N one-parameter fits improves chi^2 by chance more often than one does:
+    # the 1 % level is taken over all N (Bonferroni), chi2.isf(0.01 / N, 1)
+    from scipy.stats import chi2 as chi2_dist
+    cause_chi2 = float(chi2_dist.isf(CAUSE_P / max(1, len(results)), 1))
+    cause = best if best and (chi2_0 - results[best]["chi2"]) / birge > cause_chi2 else "none"
+    ranked = sorted(results, key=lambda n: results[n]["chi2"])
+    devs = [seed_dev]
+    if cause != "none" and EFFECTS[cause].kind != "measurement":
+        # the run-to-run noise where the fit landed: the cause's best run, re-seeded
+        c = apply_effects(case, {cause: results[cause]["value"]})
+        c = apply_overrides(c, {"particles.seed": case.particles.seed + 1})
+        d = runs_dir / f"{cause}={results[cause]['value']:.6g}_seed2"
+        summ = run(c, d)
+        again = Model(sample(profiles_of(d), pts), summ["m_dot"])
+        devs.append((metric.vec(again) - metric.vec(results[cause]["model"])) / math.sqrt(2))
+    cand_out = []
+    for rank, n in enumerate(ranked, 1):
+        r, e = results[n], EFFECTS[n]
+        se = _stderr(e, r["u"], r["evals"], metric, birge, devs if n == cause else [seed_dev])
+        r["stderr"] = se
+        cand_out.append(dict(
+            name=n, kind=e.kind, key=e.key, fitted={n: dict(value=r["value"], stderr=se)},
+            delta_after=_delta(r["model"], pts, np.ones_like(pts.fit)),
+            held_out_delta_after=_delta(r["model"], pts, ~pts.fit) if (~pts.fit).any() else None,
+            chi2=r["chi2"], score=r["chi2"] / dof, rank=rank, refined=r["refined"],
+            runs=r["runs"], mass_flux=r["model"].m_dot))
+    confounded = [] if cause == "none" else [
+        n for n in ranked if n != cause and (results[n]["chi2"] - results[cause]["chi2"]) / birge
+        < CONFOUND_CHI2]
+    after = results[cause]["model"] if cause != "none" else base
+    every = np.ones_like(pts.fit)
+    held = ~pts.fit
+    gain = dict(delta_before=_delta(base, pts, every), delta_after=_delta(after, pts, every))
+    if held.any():
+        gain.update(held_out_delta_before=_delta(base, pts, held),
+                    held_out_delta_after=_delta(after, pts, held))
+    elif pts.m_dot:                   # one line: m_dot is what the fit did not use
+        gain.update(held_out_delta_before=abs(base.m_dot / pts.m_dot - 1),
+                    held_out_delta_after=abs(after.m_dot / pts.m_dot - 1))
+    rep = dict(
+        cause=cause,
+        fitted={} if cause == "none" else {cause: dict(value=results[cause]["value"],
+                                                       stderr=results[cause]["stderr"])},
+        gain=gain, candidates=cand_out, confounded_with=confounded,
+        base=dict(chi2=chi2_0, score=chi2_0 / max(1, n_fit), mass_flux=base.m_dot,
+                  values={n: q for n, q in cands.items()}),
+        noise=dict(s_sim=s_sim, s_sim_m_dot=s_sim_m, s_level=s_level, camera="vy_err column" if pts.err.any()
+                   else "none given (vy_err absent): the simulation's noise only",
+                   birge=birge),
+        data=dict(lines=pts.ys, held_out_lines=pts.held_ys, n_fit=n_fit,
+                  m_dot_measured=pts.m_dot, m_dot_in_fit=pts.m_fit),
+        thresholds=dict(cause_chi2=cause_chi2, cause_p=CAUSE_P, confound_chi2=CONFOUND_CHI2))
+    rep["_models"] = dict(base=base, after=after, pts=pts)      # for the plots; not written
+    return rep
+
+
+def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log):
+    """Stage 3 for one solver candidate: runs at the piecewise-linear model's minimum."""
+    e = EFFECTS[n]
+    lo_u, hi_u = e.u_bounds()
+    evals = list(res["evals"])
+    n_runs = res["runs"]
+    for _ in range(max_runs):
+        u, _c = _minimise_1d(lambda u: metric.chi2(_interp_model(evals, u)),
+                             lo_u, hi_u)
+        near = min(abs(u - ue) for ue, _ in evals)
+        if near < 0.03 * (hi_u - lo_u):
+            break
+        q = e.from_u(u)
+        c = apply_effects(case, {n: q})
+        d = runs_dir / f"{n}={q:.6g}"
+        log(f"diagnose: refining {n} at {q:.6g}")
+        summ = run(c, d)
+        evals = sorted(evals + [(u, Model(sample(profiles_of(d), pts), summ["m_dot"]))],
+                       key=lambda t: t[0])
+        n_runs += 1
+    # the candidate's figures are those of its best real run
+    u_b, m_b = min(evals, key=lambda t: metric.chi2(t[1]))
+    return dict(value=e.from_u(u_b), chi2=metric.chi2(m_b), model=m_b,
+                evals=evals, u=u_b, refined=True, runs=n_runs)
+
+
+def _md(rep, case_path):
+    """diagnosis.md: the diagnosis in words."""
+    g = rep["gain"]
+    lines = [f"# Diagnosis of {case_path}", ""]
+    if rep["cause"] == "none":
+        lines += ["**Cause: none.** No candidate lowers chi^2 below the case as given by more "
+                  f"than {rep['thresholds']['cause_chi2']:.1f} (the 1 % level over "
+                  f"{len(rep['candidates'])} candidates): the case agrees with the data within "
+                  "the noise."]
+    else:
+        c = next(x for x in rep["candidates"] if x["name"] == rep["cause"])
+        (pn, pv), = c["fitted"].items()
+        lines += [f"**Cause: {rep['cause']}** ({c['kind']}; {EFFECTS[rep['cause']].doc}): "
+                  f"fitted {pn} = {pv['value']:.4g} +- {pv['stderr']:.2g}."]
+        if rep["confounded_with"]:
+            lines += ["", "Not distinguishable from it on this data (chi^2 within "
+                      f"{CONFOUND_CHI2}): {', '.join(rep['confounded_with'])}."]
+    lines += ["", "| | Delta (eq. 13), all points | held-out |", "|---|---|---|",
+              f"| case as given | {g['delta_before']:.3f} | {g.get('held_out_delta_before', float('nan')):.3f} |",
+              f"| with the cause fitted | {g['delta_after']:.3f} | {g.get('held_out_delta_after', float('nan')):.3f} |",
+              "", f"Held-out lines (not used by the fit): {rep['data']['held_out_lines']}; "
+              f"m_dot in the fit: {rep['data']['m_dot_in_fit']}.  Noise: simulation "
+              f"{rep['noise']['s_sim']:.3g} (relative), camera: {rep['noise']['camera']}.", "",
+              "| rank | candidate | kind | fitted | chi^2/dof | Delta | refined by runs |",
+              "|---|---|---|---|---|---|---|"]
+    for c in rep["candidates"]:
+        (pn, pv), = c["fitted"].items()
+        lines.append(f"| {c['rank']} | {c['name']} | {c['kind']} | {pv['value']:.4g} +- "
+                     f"{pv['stderr']:.2g} | {c['score']:.3g} | {c['delta_after']:.3f} | "
+                     f"{dict(exact='exact (no run)').get(c['refined'], 'yes' if c['refined'] else 'no (linear)')} |")
+    lines += ["", f"Base case: chi^2/dof {rep['base']['score']:.3g}, m_dot "
+              f"{rep['base']['mass_flux']:.1f} (measured {rep['data']['m_dot_measured']})."]
+    return "\n".join(lines) + "\n"
+
+
+def diagnose_cmd(args):
+    """`fempic diagnose`: diagnosis.json, diagnosis.md, diagnosis.png, candidates.png."""
+    from fempic import plots, study
+    from fempic.output import write_json
+    meas = load_measured(args.measured, lines_y=args.case.observe.lines_y,
+                         bin_width=args.case.observe.bin_width, offset=args.piv_offset,
+                         scale=args.piv_scale, flip_y=args.piv_flip_y)
+    args.out.mkdir(parents=True, exist_ok=True)
+    rep = diagnose(args.case, meas, args.out, run=study.runner(reuse=True),
+                   names=args.candidates, hold_out=args.hold_out, refine=args.refine,
+                   max_runs=args.max_runs, runs_dir=args.runs)
+    models = rep.pop("_models")
+    if MPI.COMM_WORLD.rank == 0:
+        write_json(args.out / "diagnosis.json", rep)
+        (args.out / "diagnosis.md").write_text(_md(rep, args.case_path))
+        plots.plot_diagnosis(models["pts"], models["base"], models["after"], rep,
+                             args.out / "diagnosis.png")
+        plots.plot_candidates(rep, args.out / "candidates.png")
+        g = rep["gain"]
+        print(f"cause: {rep['cause']} {rep['fitted']}; Delta {g['delta_before']:.3f} -> "
+              f"{g['delta_after']:.3f}, held out {g.get('held_out_delta_before', float('nan')):.3f}"
+              f" -> {g.get('held_out_delta_after', float('nan')):.3f}; {args.out / 'diagnosis.md'}")
     return 0

@@ -172,3 +172,49 @@ def plot_sweep(param, values, profiles_by_value, k, m_dot, path=None, m_dot_meas
     for ax in (a, b, c):
         ax.grid(alpha=0.3)
     return _save(fig, path)
+
+
+@_styled
+def plot_diagnosis(pts, base, after, rep, path=None):
+    """The measured profiles (markers; held-out lines open), the case as given (dashed) and
+    with the diagnosed cause fitted (solid), at the measured points."""
+    fig, ax = _figure(7.5, 4.8)
+    for i, y in enumerate(pts.ys):
+        sel = pts.line == i
+        o = np.argsort(pts.x[sel])
+        x, c = pts.x[sel][o] * MM, f"C{i}"
+        held = not pts.fit[sel].any()
+        ax.errorbar(x, pts.v[sel][o], yerr=pts.err[sel][o] if pts.err.any() else None, fmt="o",
+                    ms=4, color=c, mfc="none" if held else c, capsize=2,
+                    label=f"measured, y = {y * MM:.1f} mm" + (" (held out)" if held else ""))
+        ax.plot(x, base.v[sel][o], "--", color=c, lw=1.2)
+        ax.plot(x, after.v[sel][o], "-", color=c, lw=1.8)
+    g = rep["gain"]
+    ax.plot([], [], "k--", lw=1.2, label=f"case as given (Delta {g['delta_before']:.3f})")
+    ax.plot([], [], "k-", lw=1.8, label=f"cause fitted: {rep['cause']} "
+            f"(Delta {g['delta_after']:.3f})")
+    ax.set(xlabel="x (mm)", ylabel=V_LABEL, title="Diagnosis: measured vs simulated profiles")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
+@_styled
+def plot_candidates(rep, path=None):
+    """chi^2 / dof of each candidate after its fit (log scale), the case as given for scale."""
+    cands = rep["candidates"]
+    fig, ax = _figure(7.0, 0.35 * len(cands) + 1.6)
+    names = [c["name"] for c in cands][::-1]
+    vals = [c["score"] for c in cands][::-1]
+    colours = {"parameter": "C0", "physics": "C2", "measurement": "C1"}
+    ax.barh(names, vals, color=[colours[c["kind"]] for c in cands][::-1])
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+    ax.axvline(rep["base"]["score"], color="k", ls="--", lw=1)
+    handles = [Patch(color=col, label=k) for k, col in colours.items()]
+    handles.append(Line2D([], [], color="k", ls="--", lw=1, label="case as given"))
+    ax.set_xscale("log")
+    ax.set(xlabel=r"$\chi^2$ / dof after the fit (lower is better)",
+           title=f"Candidate causes (cause: {rep['cause']})")
+    ax.legend(handles=handles, loc="best", fontsize=8)
+    return _save(fig, path)

@@ -1,9 +1,13 @@
-"""Synthetic measurements and the comparison (fempic.diagnosis), on profiles with known values."""
+"""Synthetic measurements, the comparison and the diagnosis (fempic.diagnosis, fempic.effects):
+the pieces on profiles with known values, and hidden effects found end to end."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from fempic import diagnosis
-from fempic.case import CaseError, load_case
+
+from fempic.case import CaseError, apply_overrides, load_case
 from fempic.measured import MeasuredData
 
 
@@ -66,3 +70,213 @@ def test_effects_map_to_case_keys_and_unknown_ones_are_refused():
         diagnosis.apply_effects(case, {"wall_friction_typo": 0.3})
     with pytest.raises(CaseError, match="walls.mu_w"):               # range-checked as the key
         diagnosis.apply_effects(case, {"side_wall_friction": -1.0})
+
+
+# ---------------------------------------------------------------- the camera effects (eq. M1)
+
+def test_camera_view_is_eq_M1_on_profiles_known_in_closed_form():
+    """Eq. (M1) by hand.  A linear profile v = a + b x: its window mean is its value at the
+    window's centre, so the camera reports S (a + b (x - X0)) exactly.  v = x^2: the mean over
+    [x - W/2, x + W/2] is x^2 + W^2 / 12; the midpoint rule on n sub-samples gives
+    x^2 + W^2 / 12 (1 - 1 / n^2), so the tolerance is W^2 / (12 n^2) (n = 41)."""
+    from fempic.effects import camera_view
+    xs = np.linspace(-0.02, 0.02, 81)
+    x = np.linspace(-0.01, 0.01, 9)
+    v = camera_view(xs, -0.2 + 3.0 * xs, x, scale=0.9, offset=0.002, window=0.004)
+    assert v == pytest.approx(0.9 * (-0.2 + 3.0 * (x - 0.002)), rel=1e-12, abs=1e-14)
+    W = 0.006
+    q = camera_view(xs, xs ** 2, x, window=W)
+    # the profile is linear between its bins: exact for x^2 up to the bins' own chord error,
+    # h^2 / 6 for spacing h = 0.5 mm; add it to the tolerance
+    assert np.max(np.abs(q - (x ** 2 + W ** 2 / 12))) < W ** 2 / (12 * 41 ** 2) + 0.0005 ** 2 / 6
+    # bins without parcels (NaN, the obstacle) are left out of the mean; a window with none
+    # of them reports NaN
+    vn = np.where(np.abs(xs) < 0.003, np.nan, 1.0)
+    seen = camera_view(xs, vn, np.array([0.0, 0.0035, 0.01]), window=0.002)
+    assert np.isnan(seen[0]) and seen[1] == pytest.approx(1.0) and seen[2] == pytest.approx(1.0)
+
+
+def test_measurement_effects_are_range_checked_and_leave_the_case_alone():
+    from fempic.effects import split_effects
+    case = load_case("demos/cases/cylinder_small.toml")
+    assert diagnosis.apply_effects(case, {"piv_scale": 0.9}) == case
+    solver, camera = split_effects({"piv_scale": 0.9, "p_s": 8})
+    assert solver == {"p_s": 8.0} and camera == {"piv_scale": 0.9}
+    with pytest.raises(CaseError, match="piv_window"):
+        split_effects({"piv_window": -0.001})
+
+
+# ---------------------------------------------------------------- the fit, on known responses
+
+def _points(v_meas, err, ys=(0.045, 0.05), m_dot=100.0, m_err=1.0):
+    """MeasuredData of two lines of len(v_meas) // 2 points each."""
+    n = len(v_meas) // 2
+    x = np.tile(np.linspace(-0.01, 0.01, n), 2)
+    y = np.repeat(ys, n)
+    return MeasuredData(meta={"mass_flux": m_dot, "mass_flux_err": m_err},
+                        columns={"y": y, "x": x, "vy": np.asarray(v_meas, float),
+                                 "vy_err": np.full(2 * n, err)})
+
+
+def test_linear_fit_recovers_the_step_of_a_linear_response():
+    """Data exactly on the line m0 + a (m1 - m0): the closed-form least squares gives a to
+    round-off, and chi^2 there is 0.  The second line is held out, m_dot is in the fit."""
+    v0 = -0.2 * np.ones(20)
+    d = -0.05 * np.linspace(0.5, 1.5, 20)
+    m0, m1 = diagnosis.Model(v0, 100.0), diagnosis.Model(v0 + d, 90.0)
+    a = 0.37
+    pts = diagnosis.Points(_points(v0 + a * d, 0.002, m_dot=100.0 - 10.0 * a))
+    assert pts.held_ys == [0.05] and pts.m_fit and pts.fit.sum() == 10
+    for s_level in (0.0, 0.02):
+        metric = diagnosis.Metric(pts, 0.0, 0.0, s_level)
+        a_fit, _ = diagnosis._linear_fit(m0, m1, metric)
+        assert a_fit == pytest.approx(a, rel=1e-12)
+        model = diagnosis.Model(v0 + a_fit * d, 100.0 - 10.0 * a_fit)
+        assert metric.chi2(model) == pytest.approx(0.0, abs=1e-18)
+
+
+def test_chi2_counts_the_flux_level_as_one_correlated_mode():
+    """chi^2 = r' C^-1 r with C = D + g g' (Sherman-Morrison), against the dense inverse; and
+    what the level mode is for: a model 1 % off everywhere, m_dot included, is about 1 sigma off
+    at each of the 10 fit points and m_dot with independent errors (chi^2 ~ 9), but only a
+    1 % / 2 % = 0.5 sigma shift of the level (chi^2 < 0.25) when the level is known to 2 %."""
+    v = -0.2 * np.linspace(0.8, 1.2, 20)
+    pts = diagnosis.Points(_points(v, 0.002, m_dot=100.0, m_err=1.0))
+    off = diagnosis.Model(1.01 * v, 101.0)
+    for s_level in (0.0, 0.02):
+        metric = diagnosis.Metric(pts, 0.005, 0.0, s_level)
+        r = metric.vec(off)
+        C = np.diag(metric.d) + np.outer(metric.g, metric.g)
+        assert metric.chi2(off) == pytest.approx(r @ np.linalg.solve(C, r), rel=1e-10)
+    free = diagnosis.Metric(pts, 0.0, 0.0, 0.0).chi2(off)
+    by_hand = np.sum((0.01 * v[pts.fit] / 0.002) ** 2) + (1.0 / 1.0) ** 2
+    assert free == pytest.approx(by_hand, rel=1e-12)
+    # with the level known to 2 %, the same 1 % shift costs little: the pure level mode r = 0.01 g
+    # / 0.02 has chi^2 = 0.25 * g'C^-1 g = 0.25 * G / (1 + G), G = g'D^-1 g, which is < 0.25
+    lev = diagnosis.Metric(pts, 0.0, 0.0, 0.02).chi2(off)
+    assert lev < 0.25 and lev < free / 30
+
+
+def test_points_hold_out_and_its_errors():
+    pts = diagnosis.Points(_points(-0.2 * np.ones(20), 0.002), hold_out=[0.045])
+    assert pts.held_ys == [0.045] and not pts.fit[:10].any() and pts.fit[10:].all()
+    with pytest.raises(ValueError, match="every line held out"):
+        diagnosis.Points(_points(-0.2 * np.ones(20), 0.002), hold_out=[0.045, 0.05])
+    with pytest.raises(ValueError, match="no measured line"):
+        diagnosis.Points(_points(-0.2 * np.ones(20), 0.002), hold_out=[0.07])
+
+
+# ---------------------------------------------------------------- hidden effects, end to end
+# Synthetic data with one hidden effect each (or none), made with another particle seed than
+# the diagnosis' own runs (7 against the case's 1: the data's run-to-run noise is not the
+# model's), 2 % camera noise; the diagnosis is not told which effect, nor its kind, and tries
+# every candidate that applies (11).  Tiny case: 0.1 s, last 0.05 s, 4 mm cells (~14 s a run);
+# all four diagnoses share one runs directory, so the base, re-seed and probe runs are made once.
+
+TINY_DIAG = ["time.end=0.1", "time.sample_window=0.05", "mesh.size=0.004"]
+HIDDEN = {"none": {}, "p_s=10": {"p_s": 10.0}, "side_wall_friction=0.3": {"side_wall_friction": 0.3},
+          "piv_scale=0.85": {"piv_scale": 0.85}}
+
+
+@pytest.fixture(scope="module")
+def hidden(tmp_path_factory):
+    from fempic import study
+    from fempic.effects import split_effects
+    out = tmp_path_factory.mktemp("diag")
+    case = load_case("demos/cases/cylinder_small.toml", TINY_DIAG)
+    truth = apply_overrides(case, {"particles.seed": 7})
+    jobs = [(diagnosis.apply_effects(truth, eff), out / "truth" / name)
+            for name, eff in HIDDEN.items()]
+    runs = study.run_many(jobs, log=lambda s: None)
+    data = {}
+    for (name, eff), r in zip(HIDDEN.items(), runs):
+        cols, meta = diagnosis.camera_sample(diagnosis._rows(Path(r["run_dir"])), r["m_dot"], 0.02,
+                                             np.random.default_rng(5), camera=split_effects(eff)[1])
+        data[name] = MeasuredData(meta=meta, columns=cols)
+    return case, data, out
+
+
+def _diagnose(hidden, name):
+    from fempic import study
+    case, data, out = hidden
+    return diagnosis.diagnose(case, data[name], out / name, run=study.runner(reuse=True),
+                              refine=2, max_runs=2, runs_dir=out / "runs", log=lambda s: None)
+
+
+def test_no_hidden_effect_gives_no_cause(hidden):
+    """The false-positive control: data from the case as given (another seed, noise): no
+    candidate may beat the case by more than chance allows over 11 candidates (chi^2 gain below
+    chi2.isf(0.01 / 11, 1) = 11.0), so the cause is "none" and Delta stays at the noise (~2 %)."""
+    rep = _diagnose(hidden, "none")
+    print("\n", {c["name"]: round(c["chi2"], 1) for c in rep["candidates"]}, rep["base"]["chi2"])
+    assert rep["cause"] == "none", rep["candidates"][0]
+    assert rep["gain"]["delta_before"] < 0.04          # 2 % noise and ~1 % seed noise
+
+
+def test_hidden_parameter_mis_set_is_found(hidden):
+    """p_s = 10 hidden (the case says 100: the paper's Table 4 mis-set): the diagnosis names
+    p_s, fits it within 3 stderr of the truth or 30 % (the log-scaled search is coarse at
+    2 refining runs), and the held-out lines' Delta falls to the noise level."""
+    rep = _diagnose(hidden, "p_s=10")
+    f = rep["fitted"].get("p_s")
+    print("\n", rep["cause"], rep["fitted"], rep["gain"], rep["confounded_with"])
+    assert rep["cause"] == "p_s" or "p_s" in rep["confounded_with"], rep["candidates"][:3]
+    assert rep["cause"] == "p_s"
+    assert abs(f["value"] - 10.0) < max(3 * f["stderr"], 3.0)
+    g = rep["gain"]
+    assert g["held_out_delta_after"] < 0.04 < g["held_out_delta_before"]
+
+
+def test_missing_physics_is_found_and_fitted(hidden):
+    """Front/back wall friction mu_w = 0.3 hidden (the case has none: missing physics): the
+    diagnosis names side_wall_friction and fits mu_w to within 10 % (measured 0.279 +- 0.004
+    on the first try of this test's data: the stderr leaves out the run-to-run noise at the fit,
+    which here, at a third of the flux, is larger than the base's); Delta on the held-out
+    lines falls from ~180 % to below 12 % (measured 9.7 %: the noise at mu_w 0.3 is larger)."""
+    rep = _diagnose(hidden, "side_wall_friction=0.3")
+    print("\n", rep["cause"], rep["fitted"], rep["gain"])
+    assert rep["cause"] == "side_wall_friction", rep["candidates"][:3]
+    assert rep["fitted"]["side_wall_friction"]["value"] == pytest.approx(0.3, rel=0.1)
+    g = rep["gain"]
+    assert g["held_out_delta_before"] > 1.0 and g["held_out_delta_after"] < 0.12
+
+
+def test_measurement_effect_is_found_without_a_run(hidden):
+    """The camera's velocity factor off by 0.85 hidden: the simulation is right, the data are
+    not.  The diagnosis names piv_scale (kind measurement, fitted on the base run alone) within
+    3 stderr or 2 % of 0.85; m_dot, which the camera does not see, is what tells it from a
+    slower flow."""
+    rep = _diagnose(hidden, "piv_scale=0.85")
+    print("\n", rep["cause"], rep["fitted"], rep["gain"], rep["confounded_with"])
+    assert rep["cause"] == "piv_scale", rep["candidates"][:3]
+    f = rep["fitted"]["piv_scale"]
+    assert abs(f["value"] - 0.85) < max(3 * f["stderr"], 0.017)
+    assert rep["candidates"][0]["kind"] == "measurement" and rep["candidates"][0]["runs"] == 0
+    assert rep["gain"]["held_out_delta_after"] < 0.04
+
+
+def test_diagnose_command_writes_the_interface_files(hidden, tmp_path):
+    """`fempic diagnose` end to end (the runs shared with the tests above through --runs):
+    diagnosis.json with the keys of interfaces.md, diagnosis.md, the two plots; exit 0."""
+    import json
+    from fempic.cli import main
+    case, data, out = hidden
+    csv = tmp_path / "scaled.csv"
+    data["piv_scale=0.85"].write(csv)
+    sets = [a for kv in TINY_DIAG for a in ("--set", kv)]
+    d = tmp_path / "diag"
+    assert main(["diagnose", "demos/cases/cylinder_small.toml", *sets, "--measured", str(csv),
+                 "--refine", "2", "--max-runs", "2", "--runs", str(out / "runs"),
+                 "--out", str(d)]) == 0
+    rep = json.loads((d / "diagnosis.json").read_text())
+    assert {"cause", "fitted", "gain", "candidates", "confounded_with"} <= set(rep)
+    assert set(rep["gain"]) == {"delta_before", "delta_after", "held_out_delta_before",
+                                "held_out_delta_after"}
+    assert rep["cause"] == "piv_scale" and "piv_scale" in rep["fitted"]
+    assert [c["rank"] for c in rep["candidates"]] == list(range(1, len(rep["candidates"]) + 1))
+    assert {c["kind"] for c in rep["candidates"]} == {"parameter", "physics", "measurement"}
+    assert "Cause: piv_scale" in (d / "diagnosis.md").read_text()
+    assert (d / "diagnosis.png").stat().st_size > 0 and (d / "candidates.png").stat().st_size > 0
+    # a candidate name that is not an effect is refused with the allowed ones (exit 2)
+    assert main(["diagnose", "demos/cases/cylinder_small.toml", *sets, "--measured", str(csv),
+                 "--candidates", "p_s,wall_typo", "--out", str(tmp_path / "bad")]) == 2
