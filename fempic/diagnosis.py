@@ -233,6 +233,8 @@ class Metric:
         if self.m_on:
             d = np.append(d, pts.m_dot_err ** 2 + (s_sim_m * pts.m_dot) ** 2)
             g = np.append(g, s_level * pts.m_dot)
+        # a floor, so that noise-free data and an identical re-seed cannot divide by zero
+        d = np.maximum(d, 1e-12 * (np.append(v, pts.m_dot) if self.m_on else v) ** 2 + 1e-300)
         self.d, self.g = d, g
         self._gg = 1.0 + float(np.sum(g * g / d))
 
@@ -344,6 +346,8 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
             raise CaseError(f"--candidates {','.join(unknown)}: unknown; allowed: "
                             f"{', '.join(EFFECTS)}")
     run = run or study.runner(reuse=True)
+    if MPI.COMM_WORLD.rank != 0:
+        log = lambda s: None                # noqa: E731  (one rank reports)
     out = Path(out)
     runs_dir = Path(runs_dir) if runs_dir is not None else out / "runs"
     pts = Points(measured, hold_out)

@@ -280,3 +280,21 @@ def test_diagnose_command_writes_the_interface_files(hidden, tmp_path):
     # a candidate name that is not an effect is refused with the allowed ones (exit 2)
     assert main(["diagnose", "demos/cases/cylinder_small.toml", *sets, "--measured", str(csv),
                  "--candidates", "p_s,wall_typo", "--out", str(tmp_path / "bad")]) == 2
+
+
+def test_candidates_follow_the_case():
+    """Which candidates apply, and where each search starts: the paper's case has every
+    parameter at its value and the physics extensions off; obstacle_friction refines the
+    Coulomb bed, so it is a candidate only where the case has that on (a rough obstacle counts
+    as mu_wall = 1, the top of its search range)."""
+    case = load_case("demos/cases/cylinder_small.toml")
+    c = diagnosis.solver_candidates(case)
+    assert "obstacle_friction" not in c
+    assert c["p_s"] == 100.0 and c["eps_cp"] == 0.60 and c["side_wall_friction"] == 0.0
+    assert c["frictional_stress"] == 0.0
+    coul = diagnosis.apply_effects(case, {"frictional_stress": 30.0})
+    c2 = diagnosis.solver_candidates(coul)
+    assert c2["frictional_stress"] == 30.0 and c2["obstacle_friction"] == 1.0
+    slid = diagnosis.apply_effects(case, {"obstacle_friction": 0.2})
+    assert slid.frictional.model == "coulomb" and slid.frictional.coeffs["mu_wall"] == 0.2
+    assert diagnosis.solver_candidates(slid)["obstacle_friction"] == 0.2
