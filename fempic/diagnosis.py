@@ -148,7 +148,10 @@ class Points:
     m_dot, m_dot_err and m_fit (whether m_dot is in the fit)."""
 
     def __init__(self, measured, hold_out=None):
-        lines = measured.lines()
+        # points without a velocity (PIVlab's NaN vectors) carry no information: left out
+        lines = [(y, {k: v[np.isfinite(c["vy"])] for k, v in c.items()})
+                 for y, c in measured.lines()]
+        lines = [(y, c) for y, c in lines if c["vy"].size]
         if not lines:
             raise ValueError("the measured data have no points")
         ys = [y for y, _ in lines]

@@ -160,6 +160,9 @@ def test_chi2_counts_the_flux_level_as_one_correlated_mode():
 def test_points_hold_out_and_its_errors():
     pts = diagnosis.Points(_points(-0.2 * np.ones(20), 0.002), hold_out=[0.045])
     assert pts.held_ys == [0.045] and not pts.fit[:10].any() and pts.fit[10:].all()
+    v = -0.2 * np.ones(20)
+    v[3] = np.nan                                   # a missing PIV vector is left out
+    assert diagnosis.Points(_points(v, 0.002)).v.size == 19
     with pytest.raises(ValueError, match="every line held out"):
         diagnosis.Points(_points(-0.2 * np.ones(20), 0.002), hold_out=[0.045, 0.05])
     with pytest.raises(ValueError, match="no measured line"):
