@@ -57,8 +57,8 @@ from fempic.effects import (EFFECTS, apply_effects, camera_sample, camera_view, 
                             split_effects)
 from fempic.measured import load_measured, write_measured
 
-__all__ = ["apply_effects", "camera_sample", "compare", "diagnose", "synthesize_cmd",
-           "compare_cmd", "diagnose_cmd"]
+__all__ = ["apply_effects", "camera_sample", "compare", "diagnose", "profile_rows", "report_md",
+           "synthesize_cmd", "compare_cmd", "diagnose_cmd"]
 
 def compare(rows, mass_flux, measured):
     """Deviation of simulated profile rows (and m_dot) from measured data.
@@ -91,7 +91,8 @@ def _run(case, out=None):
     return run_case(case, out, comm=MPI.COMM_WORLD)
 
 
-def _rows(out):
+def profile_rows(out):
+    """A run directory's profiles.csv as rows {y, x, vy, vx} (what camera_sample samples)."""
     from fempic.measured import read_measured
     data = read_measured(out / "profiles.csv")
     c = data.columns
@@ -108,7 +109,7 @@ def synthesize_cmd(args):
     with tempfile.TemporaryDirectory() as tmp:
         summary = _run(case, Path(tmp))
         if MPI.COMM_WORLD.rank == 0:
-            cols, meta = camera_sample(_rows(Path(tmp)), summary["mass_flux"], args.noise,
+            cols, meta = camera_sample(profile_rows(Path(tmp)), summary["mass_flux"], args.noise,
                                        np.random.default_rng(args.seed), camera=camera)
             meta["effects"] = ",".join(f"{k}={v}" for k, v in args.effects.items()) or "none"
             write_measured(args.output, cols, meta)
@@ -126,9 +127,9 @@ def compare_cmd(args):
     case = apply_overrides(args.case, {"observe.lines_y": ys})
     summary = _run(case, args.out)
     if MPI.COMM_WORLD.rank == 0:
-        result = compare(_rows(args.out), summary["mass_flux"], meas)
+        result = compare(profile_rows(args.out), summary["mass_flux"], meas)
         write_json(args.out / "compare.json", result)
-        plots.plot_profiles(_rows(args.out), meas, args.out / "compare.png")
+        plots.plot_profiles(profile_rows(args.out), meas, args.out / "compare.png")
         print(f"Delta (eq. 13) = {result['delta']:.3f}; m_dot sim {summary['mass_flux']:.1f} vs "
               f"measured {meas.mass_flux} kg/(m^2 s); {args.out / 'compare.json'}")
     return 0
@@ -357,7 +358,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     case = apply_overrides(case, {"observe.lines_y": sorted({round(y, 9) for y in pts.ys})})
     cands = solver_candidates(case, names)
 
-    # 1-2. base, re-seed, one probe per solver candidate (in parallel where cores allow)
+    # 3. base, re-seed, one probe per solver candidate (in parallel where cores allow)
     jobs = [(case, runs_dir / "base"),
             (apply_overrides(case, {"particles.seed": case.particles.seed + 1}),
              runs_dir / "base_seed2")]
@@ -406,7 +407,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
                                     base.m_dot))]
         results[n] = dict(value=q, chi2=c2, model=m, evals=evals, u=u_best, refined="exact",
                           runs=0)
-    # solver candidates, stage 1: the straight line through base and probe
+    # solver candidates, screened on the straight line through base and probe
     for k, (n, q0) in enumerate(cands.items()):
         e, m1 = EFFECTS[n], models[2 + k]
         u0, u1 = float(e.to_u(q0)), float(e.to_u(probes[n]))
@@ -417,7 +418,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         mlin = _interp_model(evals, u)
         results[n] = dict(value=e.from_u(u), chi2=chi2(mlin), model=mlin,
                           evals=evals, u=u, refined=False, runs=1)
-    # stage 2: refine the best solver candidates with real runs
+    # 4. refine the best solver candidates with real runs
     order = sorted(cands, key=lambda n: results[n]["chi2"])[:max(0, refine)]
 
     def one(n):
@@ -430,7 +431,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         refined = [one(n) for n in order]
     results.update(zip(order, refined))
 
-    # 4. decision
+    # 5. decision
     best = min(results, key=lambda n: results[n]["chi2"]) if results else None
     dof = max(1, n_fit - 1)
     birge = max(1.0, results[best]["chi2"] / dof) if best else 1.0
@@ -459,6 +460,8 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
             delta_after=_delta(r["model"], pts, np.ones_like(pts.fit)),
             held_out_delta_after=_delta(r["model"], pts, ~pts.fit) if (~pts.fit).any() else None,
             chi2=r["chi2"], score=r["chi2"] / dof, rank=rank, refined=r["refined"],
+            at_bound=bool(min(abs(r["value"] - e.lo), abs(r["value"] - e.hi))
+                          <= 1e-6 * (e.hi - e.lo)),
             runs=r["runs"], mass_flux=r["model"].m_dot))
     confounded = [] if cause == "none" else [
         n for n in ranked if n != cause and (results[n]["chi2"] - results[cause]["chi2"]) / birge
@@ -480,7 +483,8 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         gain=gain, candidates=cand_out, confounded_with=confounded,
         base=dict(chi2=chi2_0, score=chi2_0 / max(1, n_fit), mass_flux=base.m_dot,
                   values={n: q for n, q in cands.items()}),
-        noise=dict(s_sim=s_sim, s_sim_m_dot=s_sim_m, s_level=s_level, camera="vy_err column" if pts.err.any()
+        noise=dict(s_sim=s_sim, s_sim_m_dot=s_sim_m, s_level=s_level,
+                   camera="vy_err column" if pts.err.any()
                    else "none given (vy_err absent): the simulation's noise only",
                    birge=birge),
         data=dict(lines=pts.ys, held_out_lines=pts.held_ys, n_fit=n_fit,
@@ -516,8 +520,8 @@ def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log):
                 evals=evals, u=u_b, refined=True, runs=n_runs)
 
 
-def _md(rep, case_path):
-    """diagnosis.md: the diagnosis in words."""
+def report_md(rep, case_path):
+    """diagnosis.md: the diagnosis `rep` (diagnose's dict) in words and a ranked table."""
     g = rep["gain"]
     lines = [f"# Diagnosis of {case_path}", ""]
     if rep["cause"] == "none":
@@ -530,12 +534,17 @@ def _md(rep, case_path):
         (pn, pv), = c["fitted"].items()
         lines += [f"**Cause: {rep['cause']}** ({c['kind']}; {EFFECTS[rep['cause']].doc}): "
                   f"fitted {pn} = {pv['value']:.4g} +- {pv['stderr']:.2g}."]
+        if c["at_bound"]:
+            lines += ["", "The fit ends at the edge of the searched range: the true cause may "
+                      "lie outside it, or be a candidate that was not tried."]
         if rep["confounded_with"]:
             lines += ["", "Not distinguishable from it on this data (chi^2 within "
                       f"{CONFOUND_CHI2}): {', '.join(rep['confounded_with'])}."]
+    nan = float("nan")
+    hb, ha = g.get("held_out_delta_before", nan), g.get("held_out_delta_after", nan)
     lines += ["", "| | Delta (eq. 13), all points | held-out |", "|---|---|---|",
-              f"| case as given | {g['delta_before']:.3f} | {g.get('held_out_delta_before', float('nan')):.3f} |",
-              f"| with the cause fitted | {g['delta_after']:.3f} | {g.get('held_out_delta_after', float('nan')):.3f} |",
+              f"| case as given | {g['delta_before']:.3f} | {hb:.3f} |",
+              f"| with the cause fitted | {g['delta_after']:.3f} | {ha:.3f} |",
               "", f"Held-out lines (not used by the fit): {rep['data']['held_out_lines']}; "
               f"m_dot in the fit: {rep['data']['m_dot_in_fit']}.  Noise: simulation "
               f"{rep['noise']['s_sim']:.3g} (relative), camera: {rep['noise']['camera']}.", "",
@@ -543,9 +552,10 @@ def _md(rep, case_path):
               "|---|---|---|---|---|---|---|"]
     for c in rep["candidates"]:
         (pn, pv), = c["fitted"].items()
+        how = ("exact (no run)" if c["refined"] == "exact" else
+               "yes" if c["refined"] else "no (linear)")
         lines.append(f"| {c['rank']} | {c['name']} | {c['kind']} | {pv['value']:.4g} +- "
-                     f"{pv['stderr']:.2g} | {c['score']:.3g} | {c['delta_after']:.3f} | "
-                     f"{dict(exact='exact (no run)').get(c['refined'], 'yes' if c['refined'] else 'no (linear)')} |")
+                     f"{pv['stderr']:.2g} | {c['score']:.3g} | {c['delta_after']:.3f} | {how} |")
     lines += ["", f"Base case: chi^2/dof {rep['base']['score']:.3g}, m_dot "
               f"{rep['base']['mass_flux']:.1f} (measured {rep['data']['m_dot_measured']})."]
     return "\n".join(lines) + "\n"
@@ -565,7 +575,7 @@ def diagnose_cmd(args):
     models = rep.pop("_models")
     if MPI.COMM_WORLD.rank == 0:
         write_json(args.out / "diagnosis.json", rep)
-        (args.out / "diagnosis.md").write_text(_md(rep, args.case_path))
+        (args.out / "diagnosis.md").write_text(report_md(rep, args.case_path))
         plots.plot_diagnosis(models["pts"], models["base"], models["after"], rep,
                              args.out / "diagnosis.png")
         plots.plot_candidates(rep, args.out / "candidates.png")

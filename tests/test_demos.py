@@ -113,3 +113,20 @@ def test_cylinder_demo_on_two_ranks(tmp_path):
     _demo("cylinder", *TINY, "--out", tmp_path / "cyl2", mpi=2)
     s = _check_run(tmp_path / "cyl2")
     assert s["ranks"] == 2
+
+
+def test_diagnose_demo(tmp_path):
+    """The diagnosis demo end to end on a tiny case with two candidates (the physics of the
+    diagnosis is tested in test_diagnosis.py): its data file, outputs and report agree."""
+    out = tmp_path / "dg"
+    text = _demo("diagnose", *TINY, "--candidates", "p_s,piv_scale", "--out", out)
+    rep = json.loads((out / "diagnosis.json").read_text())
+    for f in ("hidden.csv", "diagnosis.md", "diagnosis.png", "candidates.png"):
+        assert (out / f).is_file(), f
+    assert "# effects = side_wall_friction=0.3" in (out / "hidden.csv").read_text()
+    assert sorted(c["name"] for c in rep["candidates"]) == ["p_s", "piv_scale"]
+    assert rep["cause"] in ("none", "p_s", "piv_scale")
+    assert f"cause named: {rep['cause']}" in text
+    _check_run(out / "truth")
+    for d in ("base", "base_seed2", "p_s=30"):
+        _check_run(out / "runs" / d)

@@ -177,7 +177,8 @@ def test_points_hold_out_and_its_errors():
 # all four diagnoses share one runs directory, so the base, re-seed and probe runs are made once.
 
 TINY_DIAG = ["time.end=0.1", "time.sample_window=0.05", "mesh.size=0.004"]
-HIDDEN = {"none": {}, "p_s=10": {"p_s": 10.0}, "side_wall_friction=0.3": {"side_wall_friction": 0.3},
+HIDDEN = {"none": {}, "p_s=10": {"p_s": 10.0},
+          "side_wall_friction=0.3": {"side_wall_friction": 0.3},
           "piv_scale=0.85": {"piv_scale": 0.85}}
 
 
@@ -193,8 +194,9 @@ def hidden(tmp_path_factory):
     runs = study.run_many(jobs, log=lambda s: None)
     data = {}
     for (name, eff), r in zip(HIDDEN.items(), runs):
-        cols, meta = diagnosis.camera_sample(diagnosis._rows(Path(r["run_dir"])), r["m_dot"], 0.02,
-                                             np.random.default_rng(5), camera=split_effects(eff)[1])
+        rows = diagnosis.profile_rows(Path(r["run_dir"]))
+        cols, meta = diagnosis.camera_sample(rows, r["m_dot"], 0.02, np.random.default_rng(5),
+                                             camera=split_effects(eff)[1])
         data[name] = MeasuredData(meta=meta, columns=cols)
     return case, data, out
 
