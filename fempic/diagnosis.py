@@ -357,6 +357,11 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     pts = Points(measured, hold_out)
     case = apply_overrides(case, {"observe.lines_y": sorted({round(y, 9) for y in pts.ys})})
     cands = solver_candidates(case, names)
+    na = [n for n in (names or ()) if EFFECTS[n].kind != "measurement" and n not in cands]
+    if na:
+        raise CaseError(f"--candidates {','.join(na)}: does not apply to this case "
+                        "(obstacle_friction refines the Coulomb bed: needs frictional.model = "
+                        "coulomb)")
 
     # 3. base, re-seed, one probe per solver candidate (in parallel where cores allow)
     jobs = [(case, runs_dir / "base"),

@@ -303,3 +303,7 @@ def test_candidates_follow_the_case():
     slid = diagnosis.apply_effects(case, {"obstacle_friction": 0.2})
     assert slid.frictional.model == "coulomb" and slid.frictional.coeffs["mu_wall"] == 0.2
     assert diagnosis.solver_candidates(slid)["obstacle_friction"] == 0.2
+    # asked for where it does not apply: an error naming it, before anything runs
+    data = _points(-0.2 * np.ones(20), 0.002)
+    with pytest.raises(CaseError, match="obstacle_friction.*does not apply"):
+        diagnosis.diagnose(case, data, "/nonexistent", names=["obstacle_friction"])
