@@ -344,6 +344,9 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     apply); refine: how many solver candidates are refined; max_runs: runs per refined
     candidate beyond its probe.  Returns the diagnosis.json dict (interfaces.md)."""
     from fempic import study
+    for what, v in (("--refine", refine), ("--max-runs", max_runs)):
+        if not isinstance(v, int) or v < 0:
+            raise CaseError(f"{what} {v!r}: must be a whole number >= 0")
     if names is not None:
         unknown = [n for n in names if n not in EFFECTS]
         if unknown:

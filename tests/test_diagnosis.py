@@ -307,3 +307,5 @@ def test_candidates_follow_the_case():
     data = _points(-0.2 * np.ones(20), 0.002)
     with pytest.raises(CaseError, match="obstacle_friction.*does not apply"):
         diagnosis.diagnose(case, data, "/nonexistent", names=["obstacle_friction"])
+    with pytest.raises(CaseError, match="--max-runs -1"):
+        diagnosis.diagnose(case, data, "/nonexistent", max_runs=-1)
