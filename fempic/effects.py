@@ -36,7 +36,8 @@ from typing import Mapping
 
 import numpy as np
 
-from fempic.case import Case, CaseError, apply_overrides, get_value
+from fempic.case import (Case, CaseError, apply_overrides, case_from_dict, case_to_dict,
+                         get_value)
 
 __all__ = ["Effect", "EFFECTS", "KINDS", "apply_effects", "camera_view", "split_effects",
            "camera_sample"]
@@ -49,9 +50,10 @@ class Effect:
     """One effect / candidate cause.
 
     key: the dotted case key the value sets (parameter, physics) or None (measurement);
-    off: the value at which a physics or measurement effect is absent; switch_on: the further
-    case keys a physics effect needs when on; lo, hi: the range a diagnosis searches; log: search
-    in log(value); probe(q0): the value of the first trial run away from the case's q0.
+    off: the value at which a physics or measurement effect is absent (None: it has none);
+    switch_on: the further case keys a physics effect needs when on; switch_off: the case keys
+    that turn it off where the case has it on; lo, hi: the range a diagnosis searches; log:
+    search in log(value); probe(q0): the value of the first trial run away from the case's q0.
     """
     name: str
     kind: str
@@ -62,13 +64,18 @@ class Effect:
     log: bool = False
     off: float | None = None
     switch_on: tuple = ()
+    switch_off: tuple = ()
     doc: str = ""
 
     def probe(self, q0: float) -> float:
         """The first trial value: q0 times (log) or plus probe_step, turned back inside
-        [lo, hi] by stepping the other way."""
-        up = q0 * self.probe_step if self.log else q0 + self.probe_step
-        down = q0 / self.probe_step if self.log else q0 - self.probe_step
+        [lo, hi] by stepping the other way.  A physics effect the case already has on (q0 not
+        its off value) is probed at 1.4 q0 (or 0.6 q0): a mis-set strength, not a switch."""
+        if self.kind == "physics" and q0 != self.off:
+            up, down = 1.4 * q0, 0.6 * q0
+        else:
+            up = q0 * self.probe_step if self.log else q0 + self.probe_step
+            down = q0 / self.probe_step if self.log else q0 - self.probe_step
         return up if self.lo <= up <= self.hi else down
 
     def to_u(self, q):
@@ -100,11 +107,11 @@ EFFECTS: dict[str, Effect] = {e.name: e for e in (
     _e("diameter", "parameter", "particles.diameter", 5e-5, 3e-4, 1.3, log=True,
        doc="bead diameter d, m"),
     _e("side_wall_friction", "physics", "walls.mu_w", 0.0, 0.8, 0.2, off=0.0,
-       doc="front/back wall friction coefficient mu_w (eq. F1)"),
+       switch_off=(("walls.mu_w", 0.0),), doc="front/back wall friction coefficient mu_w (eq. F1)"),
     _e("frictional_stress", "physics", "frictional.angle_deg", 0.0, 45.0, 25.0, off=0.0,
        switch_on=(("frictional.model", "coulomb"), ("packing.eps_sub", 0.8)),
-       doc="internal friction angle phi_f of the Coulomb bed, deg (eqs C1, C2)"),
-    _e("obstacle_friction", "physics", "frictional.mu_wall", 0.0, 1.0, 0.35, off=0.0,
+       switch_off=(("frictional.model", "none"),), doc="internal friction angle phi_f of the Coulomb bed, deg (eqs C1, C2)"),
+    _e("obstacle_friction", "physics", "frictional.mu_wall", 0.01, 1.0, 0.35, off=None,
        switch_on=(("frictional.model", "coulomb"), ("packing.eps_sub", 0.8)),
        doc="Coulomb wall friction mu_wall of the bed on the obstacle (eq. C3)"),
     _e("piv_scale", "measurement", None, 0.5, 2.0, 1.1, log=True, off=1.0,
@@ -134,16 +141,27 @@ def split_effects(effects: Mapping[str, float]):
 
 def apply_effects(case: Case, effects: Mapping[str, float]) -> Case:
     """The case with each solver effect set to its value (CaseError for unknown names, values
-    range-checked as their case keys are); a physics extension at its off value stays off;
-    measurement effects do not change the case (see camera_view)."""
+    range-checked as their case keys are).  A physics effect at its off value is off: left off,
+    or switched off where the case has it on; otherwise it is switched on with its value.
+    Measurement effects do not change the case (see camera_view)."""
     solver, _ = split_effects(effects)
-    over = {}
+    over, off = {}, []
     for name, value in solver.items():
         e = EFFECTS[name]
-        if e.kind == "physics" and value == e.off:
+        if e.kind == "physics" and e.off is not None and value == e.off:
+            if case_value(case, name) != e.off:
+                off += list(e.switch_off)
             continue
         over.update(e.switch_on)
         over[e.key] = value
+    if off:
+        # a section switched to another model loses the old model's coefficients
+        data = case_to_dict(case)
+        for key, value in off:
+            section, leaf = key.split(".")
+            data[section] = {"model": value} if leaf == "model" else {**data[section],
+                                                                      leaf: value}
+        case = case_from_dict(data)
     return apply_overrides(case, over) if over else case
 
 

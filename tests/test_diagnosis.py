@@ -303,6 +303,15 @@ def test_candidates_follow_the_case():
     slid = diagnosis.apply_effects(case, {"obstacle_friction": 0.2})
     assert slid.frictional.model == "coulomb" and slid.frictional.coeffs["mu_wall"] == 0.2
     assert diagnosis.solver_candidates(slid)["obstacle_friction"] == 0.2
+    # on a case that has an extension on, its effect is a strength: probed at 1.4 x, and its
+    # off value switches it off (not "leaves it as it is")
+    from fempic.effects import EFFECTS
+    assert EFFECTS["frictional_stress"].probe(30.0) == pytest.approx(42.0)
+    assert EFFECTS["obstacle_friction"].probe(1.0) == pytest.approx(0.6)
+    assert EFFECTS["side_wall_friction"].probe(0.0) == pytest.approx(0.2)
+    assert diagnosis.apply_effects(coul, {"frictional_stress": 0}).frictional.model == "none"
+    walled = diagnosis.apply_effects(case, {"side_wall_friction": 0.3})
+    assert diagnosis.apply_effects(walled, {"side_wall_friction": 0}).walls.coeffs["mu_w"] == 0
     # asked for where it does not apply: an error naming it, before anything runs
     data = _points(-0.2 * np.ones(20), 0.002)
     with pytest.raises(CaseError, match="obstacle_friction.*does not apply"):
