@@ -6,7 +6,8 @@ data).  Three kinds (interfaces.md, "Effect and candidate names"):
 
 parameter     a case key mis-set; the effect's value is the true value of the key
               (``eps_cp``, ``p_s``, ``beta``, ``r_n``, ``r_t``, ``diameter``).
-physics       a term of the solver that the case leaves off, with its parameter (off at 0):
+physics       a term of the solver, with its parameter (0: off, and switched off where the
+              case has it on; where it is on, a diagnosis searches its strength):
               ``side_wall_friction=MU_W``  Coulomb friction on the front and back walls
                   (walls.mu_w, eq. F1 in fempic.friction);
               ``frictional_stress=PHI_F``  the bed's rate-independent Coulomb shear stress with
@@ -15,7 +16,8 @@ physics       a term of the solver that the case leaves off, with its parameter 
                   run, and the obstacle rough);
               ``obstacle_friction=MU_WALL``  the same Coulomb bed (PHI_F 25 deg) sliding on the
                   obstacle with Coulomb wall friction mu_wall phi instead of resting on it
-                  (frictional.mu_wall, eq. C3): the paper's "particles slip along the wall".
+                  (frictional.mu_wall, eq. C3): the paper's "particles slip along the wall"
+                  (no off value: a refinement of the Coulomb bed, mu_wall in [0.01, 1]).
 measurement   how the camera and PIVlab see the flow, applied to the simulated profiles (no
               rerun needed), eq. (M1) below:
               ``piv_scale=S``     the velocity conversion factor off by S (v_seen = S v);
@@ -40,7 +42,7 @@ from fempic.case import (Case, CaseError, apply_overrides, case_from_dict, case_
                          get_value)
 
 __all__ = ["Effect", "EFFECTS", "KINDS", "apply_effects", "camera_view", "split_effects",
-           "camera_sample"]
+           "camera_sample", "case_value"]
 
 KINDS = ("parameter", "physics", "measurement")
 
