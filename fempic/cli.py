@@ -78,6 +78,11 @@ def _list_of_values(text: str) -> list[Any]:
     return [_toml_or_str(p) for p in text.split(",") if p.strip()]
 
 
+def _names(text: str) -> list[str]:
+    """"a, b,c" -> ["a", "b", "c"] (empty items dropped)."""
+    return [k.strip() for k in text.split(",") if k.strip()]
+
+
 def _floats_pair(text: str) -> tuple[float, float]:
     try:
         a, b = (float(p) for p in text.split(","))
@@ -150,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
                                         "measure the gain")
     _add_common(p)
     _add_measured(p)
-    p.add_argument("--candidates", type=lambda s: [k.strip() for k in s.split(",") if k.strip()],
+    p.add_argument("--candidates", type=_names,
                    default=None, metavar="N1,N2,...",
                    help="effect names to try as causes (default: every one that applies)")
     p.add_argument("--hold-out", type=lambda s: [float(v) for v in s.split(",") if v.strip()],
@@ -195,7 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sensitivity", help="sensitivities S_v, S_m (eqs 11, 12) at +-REL")
     _add_common(p)
-    p.add_argument("--params", type=lambda s: [k.strip() for k in s.split(",") if k.strip()],
+    p.add_argument("--params", type=_names,
                    default=list(SENSITIVITY_DEFAULT), metavar="K1,K2,...",
                    help="dotted case keys (default: " + ",".join(SENSITIVITY_DEFAULT) + ")")
     p.add_argument("--rel", type=float, default=0.05, metavar="REL",

@@ -69,10 +69,7 @@ def compare(rows, mass_flux, measured):
     lines, sim_all, ref_all = [], [], []
     ys = sorted({r["y"] for r in rows})
     for y, cols in measured.lines():
-        y_sim = min(ys, key=lambda v: abs(v - y))
-        if abs(y_sim - y) > 1e-6:
-            raise ValueError(f"measured line y = {y} m has no simulated line (lines: {ys})")
-        xs, vs = obs.select_line(rows, y_sim)
+        xs, vs = obs.select_line(rows, _nearest_line(ys, y))
         ok = np.isfinite(vs)
         v_sim = np.interp(cols["x"], xs[ok], vs[ok], left=np.nan, right=np.nan)
         d = obs.delta(v_sim, cols["vy"])
@@ -84,6 +81,15 @@ def compare(rows, mass_flux, measured):
     m_dev = (mass_flux - m_meas) / m_meas if m_meas else None
     return dict(delta=overall["delta"], delta_detail=overall, lines=lines,
                 mass_flux_sim=mass_flux, mass_flux_measured=m_meas, mass_flux_rel_dev=m_dev)
+
+
+def _nearest_line(ys, y):
+    """The simulated line (of heights ys) a measured line at y is compared with: the nearest,
+    which must lie within 1 um."""
+    y_sim = min(ys, key=lambda v: abs(v - y))
+    if abs(y_sim - y) > 1e-6:
+        raise ValueError(f"measured line y = {y} m has no simulated line (lines: {sorted(ys)})")
+    return y_sim
 
 
 def _run(case, out=None):
@@ -105,7 +111,6 @@ def synthesize_cmd(args):
     _, camera = split_effects(args.effects)
     case = apply_effects(args.case, args.effects)
     import tempfile
-    from pathlib import Path
     with tempfile.TemporaryDirectory() as tmp:
         summary = _run(case, Path(tmp))
         if MPI.COMM_WORLD.rank == 0:
@@ -181,14 +186,8 @@ class Points:
 
 def profiles_of(run_dir):
     """{y: (x, vy)} of a run directory's profiles.csv, each line sorted by x."""
-    from fempic.measured import read_measured
-    d = read_measured(Path(run_dir) / "profiles.csv")
-    out = {}
-    for y in np.unique(np.round(d.y, 9)):
-        sel = np.abs(d.y - y) < 1e-9
-        o = np.argsort(d.x[sel])
-        out[float(y)] = (d.x[sel][o], d.vy[sel][o])
-    return out
+    rows = profile_rows(Path(run_dir))
+    return {y: obs.select_line(rows, y) for y in sorted({r["y"] for r in rows})}
 
 
 def sample(profiles, pts, camera=None):
@@ -198,12 +197,8 @@ def sample(profiles, pts, camera=None):
     kw.update({k[4:]: v for k, v in (camera or {}).items()})
     out = np.full(pts.v.shape, np.nan)
     for i, y in enumerate(pts.ys):
-        ysim = min(profiles, key=lambda v: abs(v - y))
-        if abs(ysim - y) > 1e-6:
-            raise ValueError(f"measured line y = {y} m has no simulated line "
-                             f"(lines {sorted(profiles)})")
         sel = pts.line == i
-        out[sel] = camera_view(*profiles[ysim], pts.x[sel], **kw)
+        out[sel] = camera_view(*profiles[_nearest_line(profiles, y)], pts.x[sel], **kw)
     return out
 
 
@@ -383,7 +378,8 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
             run(c, d)
     sums = [MPI.COMM_WORLD.bcast(study.cached(c, d) if MPI.COMM_WORLD.rank == 0 else None)
             for c, d in jobs]
-    models = [Model(sample(profiles_of(d), pts), r["m_dot"]) for (c, d), r in zip(jobs, sums)]
+    profs = [profiles_of(d) for _, d in jobs]
+    models = [Model(sample(pr, pts), r["m_dot"]) for pr, r in zip(profs, sums)]
     base, reseed = models[0], models[1]
     ok = np.isfinite(base.v) & np.isfinite(reseed.v) & (pts.v != 0)
     s_sim = float(np.sqrt(np.mean(((base.v[ok] - reseed.v[ok]) / pts.v[ok]) ** 2) / 2))
@@ -399,7 +395,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
 
     results = {}
     # measurement candidates: exact, on the base run's profiles
-    base_prof = profiles_of(jobs[0][1])
+    base_prof = profs[0]
     for n, e in EFFECTS.items():
         if e.kind != "measurement" or (names is not None and n not in names):
             continue
