@@ -158,6 +158,12 @@ _NO_SLIP = CoeffSpec(kind="str", default="obstacle",
                          "wall friction with coulomb's mu_wall): "
                          "obstacle | walls | obstacle+walls | none")
 
+_EPS_MIN = CoeffSpec(default=0.0, lo=0.0, hi=1.0, hi_open=True, unit="-",
+                     doc="the bed has frictional strength only where the packing's eps_p is at "
+                         "least this (OpenFOAM's alphaMinFriction, MFiX's EPS_F_MIN): the "
+                         "yield pressure is tau_p where tau_p >= tau_p(eps_min), else 0; 0 = "
+                         "everywhere")
+
 #: the packing's sub-filter excess (fempic.stress, "Sub-filter excess"); 0 = off
 _EPS_SUB = CoeffSpec(default=0.0, lo=0.0, hi=1.0, hi_open=True, unit="-",
                      doc="the packing also sees the unfiltered deposit's excess above this "
@@ -198,13 +204,13 @@ MODEL_COEFFS: dict[str, dict[str, dict[str, CoeffSpec]]] = {
     "frictional": {
         "none": {},
         "schaeffer": {
-            "angle_deg": _FRICTION_ANGLE, "no_slip": _NO_SLIP,
+            "angle_deg": _FRICTION_ANGLE, "no_slip": _NO_SLIP, "eps_min": _EPS_MIN,
             "gamma_0": CoeffSpec(default=0.1, lo=0.0, lo_open=True, unit="1/s",
                                  doc="regularisation strain rate: below yield the bed creeps "
                                      "at strain rates < gamma_0"),
         },
         "coulomb": {
-            "angle_deg": _FRICTION_ANGLE, "no_slip": _NO_SLIP,
+            "angle_deg": _FRICTION_ANGLE, "no_slip": _NO_SLIP, "eps_min": _EPS_MIN,
             "max_it": CoeffSpec(kind="int", default=30, lo=1,
                                 doc="augmented-Lagrangian iterations per step, at most"),
             "tol": CoeffSpec(default=1e-3, lo=0.0, hi=1.0, lo_open=True, hi_open=True,

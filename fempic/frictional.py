@@ -80,7 +80,13 @@ class _FrictionBase:
     active = True
     iterations = 1            # linear solves in the last step
 
-    def __init__(self, proj, facet_tags, tags, interp, angle_deg, no_slip, petsc_options):
+    def __init__(self, proj, facet_tags, tags, interp, angle_deg, no_slip, petsc_options,
+                 p_min=0.0):
+        if not (isinstance(p_min, (int, float)) and p_min >= 0 and math.isfinite(p_min)):
+            raise ValueError(f"frictional p_min = {p_min!r}; allowed: >= 0 (Pa, the packing "
+                             "pressure tau_p(eps_min) below which the bed has no frictional "
+                             "strength)")
+        self._p_min = fem.Constant(proj.mesh, PETSc.ScalarType(float(p_min)))
         if not (isinstance(angle_deg, (int, float)) and 0.0 < angle_deg < 90.0):
             raise ValueError(f"frictional.angle_deg = {angle_deg!r}; allowed: 0 < angle < 90 "
                              "(degrees, the angle of internal friction phi_f)")
@@ -118,6 +124,21 @@ class _FrictionBase:
     def reset(self):
         """Forget the state carried between steps (a new set of parcels)."""
         self.u.x.array[:] = 0.0
+
+    @property
+    def p_min(self):
+        """The frictional threshold p_min = tau_p(eps_min) (Pa) of (F0)."""
+        return float(self._p_min.value)
+
+    @p_min.setter
+    def p_min(self, value):
+        self._p_min.value = float(value)
+
+    def _yield_pressure(self):
+        """The frictional pressure as a UFL expression (F0): phi where phi >= p_min (the bed at
+        or above eps_min, where the beads hold an enduring contact network), 0 where it is
+        looser (p_min = 0: phi everywhere)."""
+        return ufl.conditional(ufl.ge(self.p, self._p_min), ufl.max_value(self.p, 0.0), 0.0)
 
     def _operator(self, a_form, rho_f, dt):
         """Assemble a_form (with the rough boundaries) plus the lumped mass rho_f m / dt."""
@@ -174,8 +195,9 @@ class SchaefferFriction(_FrictionBase):
     defaults = {"angle_deg": 25.0, "gamma_0": 0.1, "no_slip": "obstacle"}
 
     def __init__(self, proj, facet_tags, tags, interp, angle_deg=25.0, gamma_0=0.1,
-                 no_slip="obstacle", petsc_options=None):
-        super().__init__(proj, facet_tags, tags, interp, angle_deg, no_slip, petsc_options)
+                 no_slip="obstacle", petsc_options=None, p_min=0.0):
+        super().__init__(proj, facet_tags, tags, interp, angle_deg, no_slip, petsc_options,
+                         p_min)
         if not (isinstance(gamma_0, (int, float)) and gamma_0 > 0 and math.isfinite(gamma_0)):
             raise ValueError(f"frictional.gamma_0 = {gamma_0!r}; allowed: > 0 (1/s)")
         self.gamma_0 = float(gamma_0)
@@ -194,7 +216,7 @@ class SchaefferFriction(_FrictionBase):
         """mu_f of (S1) as a UFL expression of the velocity u and the pressure self.p."""
         Dd = ufl.dev(ufl.sym(ufl.grad(u)))
         four_I2 = 2.0 * ufl.inner(Dd, Dd)
-        return self.sin_phi * ufl.max_value(self.p, 0.0) / ufl.sqrt(four_I2 + self.gamma_0 ** 2)
+        return self.sin_phi * self._yield_pressure() / ufl.sqrt(four_I2 + self.gamma_0 ** 2)
 
     def solve(self, rho_w, j_w, p, dt):
         """u of (S2) from nodal rho_w (P1 Function, kg/m^3), j_w (vector P1 Function, kg/(m^2
@@ -224,7 +246,8 @@ class CoulombPlastic(_FrictionBase):
                                                         + 2 int (r gamma - lambda) : D(w)
         gamma:  xi = dev D(u) + lambda / r,  gamma = max(0, 1 - tau_y / (r |xi|)) xi
         lambda: lambda += r (dev D(u) - gamma)                                         (C2)
-    until |dev D(u) - gamma| <= tol |dev D(u)| (L2 over the mesh) or max_it.  Where the stress
+    until |dev D(u) - gamma| and the change of gamma over the iteration are both <= tol
+    |dev D(u)| (L2 over the mesh; the primal and dual residuals of ADMM), or max_it.  Where the stress
     a region needs stays below tau_y, gamma = 0 exactly: it is rigid, without the regularised
     model's creep.  r = max(rho_w) h^2 / dt (h the mean cell size) balances the two operators;
     gamma and lambda are kept from step to step (a warm start).
@@ -250,8 +273,9 @@ class CoulombPlastic(_FrictionBase):
     defaults = {"angle_deg": 25.0, "no_slip": "obstacle", "max_it": 30, "tol": 1e-3}
 
     def __init__(self, proj, facet_tags, tags, interp, angle_deg=25.0, no_slip="obstacle",
-                 max_it=30, tol=1e-3, mu_wall=None, petsc_options=None):
-        super().__init__(proj, facet_tags, tags, interp, angle_deg, no_slip, petsc_options)
+                 max_it=30, tol=1e-3, mu_wall=None, petsc_options=None, p_min=0.0):
+        super().__init__(proj, facet_tags, tags, interp, angle_deg, no_slip, petsc_options,
+                         p_min)
         if not (isinstance(max_it, int) and max_it >= 1):
             raise ValueError(f"frictional.max_it = {max_it!r}; allowed: an integer >= 1")
         if not (isinstance(tol, (int, float)) and 0 < tol < 1):
@@ -269,7 +293,7 @@ class CoulombPlastic(_FrictionBase):
         self.gamma, self.lam = fem.Function(T0), fem.Function(T0)
         self._devD, self._tau = fem.Function(T0), fem.Function(S0)
         self._e_devD = compat.expression(ufl.dev(ufl.sym(ufl.grad(self.u))), T0)
-        self._e_tau = compat.expression(self.sin_phi * ufl.max_value(self.p, 0.0), S0)
+        self._e_tau = compat.expression(self.sin_phi * self._yield_pressure(), S0)
         self._r = fem.Constant(mesh, PETSc.ScalarType(1.0))
         u, w = ufl.TrialFunction(self.V), ufl.TestFunction(self.V)
         Dw = ufl.sym(ufl.grad(w))
@@ -321,7 +345,8 @@ class CoulombPlastic(_FrictionBase):
         """mu_wall phi_b at the wall nodes (phi of this step, in V's node order)."""
         p = np.empty(self.proj.n_local)
         p[self.perm] = self.p.x.array
-        return self.mu_wall * np.maximum(p[self._wb], 0.0)
+        pb = np.maximum(p[self._wb], 0.0)
+        return self.mu_wall * np.where(pb >= self.p_min, pb, 0.0)
 
     def _wall_step(self, rb, tau_w):
         """The slip and multiplier updates of (C3) from the current u, tau_w the wall yield
@@ -388,9 +413,14 @@ class CoulombPlastic(_FrictionBase):
             shrink = np.maximum(0.0, 1.0 - tau / np.maximum(r * self._norm(xi), 1e-300))
             g = shrink[:, None, None] * xi
             res = D - g
+            change = g - self.gamma.x.array.reshape(-1, gd, gd)
             self.gamma.x.array[:] = g.ravel()
             self.lam.x.array[:] += r * res.ravel()
-            done = self._l2_sq(res) <= self.tol ** 2 * max(self._l2_sq(D), 1e-300)
+            # both ADMM residuals: the primal D - gamma, and the dual one, the change of gamma
+            # (where tau_y = 0, gamma = D + lambda / r makes the primal one vanish at once
+            # while u still carries the penalty's viscosity r from the last iterate)
+            scale = self.tol ** 2 * max(self._l2_sq(D), 1e-300)
+            done = self._l2_sq(res) <= scale and self._l2_sq(change) <= scale
             if wall:            # the wall slip has converged too (relative, in its own norm)
                 w_res, w_ut = (comm.allreduce(v) for v in self._wall_step(rb, tau_w))
                 done = done and w_res <= self.tol ** 2 * max(w_ut, 1e-300)
@@ -400,8 +430,9 @@ class CoulombPlastic(_FrictionBase):
         return self.u, jw / rho_f[:, None]
 
 
-def make_frictional(case, proj, facet_tags, tags, interp):
-    """The case's frictional stress (``[frictional]``), or None for model "none"."""
+def make_frictional(case, proj, facet_tags, tags, interp, stress=None):
+    """The case's frictional stress (``[frictional]``), or None for model "none"; stress (the
+    case's particle-stress model, fempic.stress) turns ``eps_min`` into p_min = tau_p(eps_min)."""
     sec = case.frictional
     if sec.model == "none":
         return None
@@ -409,5 +440,11 @@ def make_frictional(case, proj, facet_tags, tags, interp):
         raise ValueError(f"frictional.model = {sec.model!r}; allowed: none, "
                          f"{', '.join(sorted(FRICTIONAL_MODELS))}")
     opts = dict(getattr(case.solver, "frictional", None) or {})
+    coeffs = dict(sec.coeffs)
+    eps_min = float(coeffs.pop("eps_min", 0.0) or 0.0)
+    if eps_min > 0.0:
+        if stress is None:
+            raise ValueError("frictional.eps_min needs the particle-stress model (tau_p)")
+        coeffs["p_min"] = float(stress.tau(np.array([eps_min]))[0])
     return FRICTIONAL_MODELS[sec.model](proj, facet_tags, tags, interp,
-                                        petsc_options=opts, **sec.coeffs)
+                                        petsc_options=opts, **coeffs)

@@ -158,7 +158,7 @@ class Simulation:
         self.damping = make_damping(case)
         self.friction = make_side_wall_friction(case)
         self.frictional = make_frictional(case, self.proj, self.domain.facet_tags, TAGS,
-                                          self.interp)
+                                          self.interp, stress=self.stress)
         # The silo above the inlet is full: parcels pushed up meet material, so for the parcels
         # the inlet is a wall (the gas sees ambient pressure there); they leave only below.
         self.walls = make_walls(case, wall_tags=bnd["particle_walls"],

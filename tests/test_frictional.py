@@ -37,7 +37,8 @@ def _overrides(extra=()):
 
 def test_case_keys_are_validated():
     case = load_case("demos/cases/cylinder_small.toml", ["frictional.model=schaeffer"])
-    assert case.frictional.coeffs == {"angle_deg": 25.0, "gamma_0": 0.1, "no_slip": "obstacle"}
+    assert case.frictional.coeffs == {"angle_deg": 25.0, "gamma_0": 0.1, "no_slip": "obstacle",
+                                      "eps_min": 0.0}
     with pytest.raises(CaseError, match="frictional.no_slip"):
         load_case("demos/cases/cylinder_small.toml",
                   ["frictional.model=schaeffer", "frictional.no_slip=sides"])
@@ -46,6 +47,9 @@ def test_case_keys_are_validated():
                   ["frictional.model=schaeffer", "frictional.angle_deg=95"])
     with pytest.raises(CaseError, match="frictional.model"):
         load_case("demos/cases/cylinder_small.toml", ["frictional.model=mohr"])
+    with pytest.raises(CaseError, match="frictional.eps_min"):
+        load_case("demos/cases/cylinder_small.toml",
+                  ["frictional.model=coulomb", "frictional.eps_min=1.2"])
     with pytest.raises(CaseError, match="frictional.gamma_0"):     # a schaeffer coefficient
         load_case("demos/cases/cylinder_small.toml",
                   ["frictional.model=coulomb", "frictional.gamma_0=0.1"])
@@ -93,10 +97,11 @@ WALL_MODEL = lambda proj, ft: CoulombPlastic(proj, ft, TAGS, None, angle_deg=30.
                                              mu_wall=MU_WALL)
 
 
-def _slab(tau_ratio, steps, model="schaeffer", dt=5e-4):
+def _slab(tau_ratio, steps, model="schaeffer", dt=5e-4, p_min_ratio=0.0):
     """A slab of beads (rho_m = 2474 x 0.58) between two rough walls (frictional.no_slip =
     walls), pressure p uniform with sin(phi_f) p = tau_ratio rho_m g b, falling from rest:
-    the nodal solve (S2) stepped with u_hat = u + g dt.  Returns the times, the mean velocity
+    the nodal solve (S2) stepped with u_hat = u + g dt; the frictional threshold p_min (F0)
+    is p_min_ratio p.  Returns the times, the mean velocity
     of the free nodes, their mass per depth and the yield stress."""
     case = load_case("demos/cases/cylinder_small.toml", _overrides())
     dom = create_domain(case, MPI.COMM_SELF)
@@ -106,6 +111,7 @@ def _slab(tau_ratio, steps, model="schaeffer", dt=5e-4):
     fr = (MODELS[model] if model in MODELS else WALL_MODEL)(proj, dom.facet_tags)
     rho_m, g, b = 2474.0 * 0.58, 9.81, W / 2
     tau_y = tau_ratio * rho_m * g * b
+    fr.p_min = p_min_ratio * tau_y / math.sin(math.radians(30.0))
     p = np.full(Q1.dofmap.index_map.size_local + Q1.dofmap.index_map.num_ghosts,
                 tau_y / math.sin(math.radians(30.0)))
     rho = compat.dolfinx.fem.Function(Q1)
@@ -176,3 +182,23 @@ def test_slab_slides_on_coulomb_walls(tau_ratio, slides):
     else:
         assert hold > 9.81 * mass
         assert abs(ubar[-1]) < 1e-3 * 9.81 * ts[-1]       # a thousandth of a free fall
+
+
+@pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="serial check")
+@pytest.mark.parametrize("model", sorted(MODELS) + ["coulomb_wall"])
+def test_loose_bed_has_no_frictional_strength(model):
+    """frictional.eps_min (F0: the yield pressure is phi only where phi >= p_min =
+    tau_p(eps_min)): the slab that the walls hold (twice the stress it needs,
+    test_slab_below_yield_holds) falls freely when its pressure is just below the threshold,
+    and is held again just above it.  Reference: free fall, u = -g t (no stress acts: u =
+    u_hat at every free node), to round-off for schaeffer (mu_f = 0: one linear solve) and to
+    1e-5 for coulomb (ALG2 stops at tol = 1e-6 of its primal and dual residuals: measured
+    3.6e-7); held: below a thousandth of a free fall's speed (coulomb; schaeffer creeps below
+    gamma_0 b, as above)."""
+    # the threshold is built from the yield expression, so set it before the forms: a fresh slab
+    ts, ubar, _, _ = _slab(2.0 if model != "coulomb_wall" else 3.0, 40, model,
+                           p_min_ratio=1.001)
+    assert ubar[-1] == pytest.approx(-9.81 * ts[-1], rel=1e-9 if model == "schaeffer" else 1e-5)
+    ts, ubar, _, _ = _slab(2.0 if model != "coulomb_wall" else 3.0, 40, model,
+                           p_min_ratio=0.999)
+    assert abs(ubar[-1]) < (0.1 * W / 2 if model == "schaeffer" else 1e-3 * 9.81 * ts[-1])
