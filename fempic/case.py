@@ -214,7 +214,8 @@ MODEL_COEFFS: dict[str, dict[str, dict[str, CoeffSpec]]] = {
             "max_it": CoeffSpec(kind="int", default=30, lo=1,
                                 doc="augmented-Lagrangian iterations per step, at most"),
             "tol": CoeffSpec(default=1e-3, lo=0.0, hi=1.0, lo_open=True, hi_open=True,
-                             doc="relative L2 tolerance of |dev D(u) - gamma|"),
+                             doc="relative L2 tolerance of |dev D(u) - gamma| and of the "
+                                 "change of gamma"),
             "mu_wall": CoeffSpec(lo=0.0, lo_open=True, unit="-",
                                  doc="Coulomb friction coefficient of the beads on the rough "
                                      "boundaries (frictional.no_slip): they slide where the "

@@ -21,6 +21,13 @@ reaches sin(phi_f) times the normal stress.  Selected by ``frictional.model``:
   (:class:`CoulombPlastic`, eqs C1, C2: augmented-Lagrangian iterations): a region whose
   stress stays below yield is rigid, without creep.
 
+Both take ``frictional.eps_min`` (MFiX's EPS_F_MIN, OpenFOAM's alphaMinFriction): the bed
+has frictional strength only where it holds an enduring contact network,
+
+      yield pressure = phi  where phi >= p_min = tau_p(eps_min),  0 elsewhere             (F0)
+
+(per cell; 0, the default, keeps it everywhere), in (S1), (C1) and the wall friction (C3).
+
 Time integration (fempic.simulation step 6, on the velocity v* after this step's packing
 correction, with its phi; the parcels then move by dt times the change): the parcels'
 momentum is deposited on P1, with the weights w_p = m_p (1 + D_p dt) that the
