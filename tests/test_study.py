@@ -160,7 +160,8 @@ def eps_cp_pair(tmp_path_factory):
     "to 7-10 % of v_far in these 2.5 mm cells (4 % in 1.25 mm cells: a stagnant zone) with a "
     "separation zone, but the bed then moves as a plug and the slip-shear peak is gone (k "
     "0.95-0.97 < 1); a smooth obstacle or side-wall friction bring k > 1 back and the cap "
-    "moves (16-24 %); see "
+    "moves (16-24 %); so does the frictional threshold frictional.eps_min 0.56-0.575 (k "
+    "1.04-1.06, cap 20-28 %), also at Fig. 5(c)'s lower flux (149: k 1.04, cap 15 %); see "
     "docs/paper-comparison.md"))
 def test_three_zones_around_the_cylinder(eps_cp_pair):
     """The paper's Fig. 5 with the paper's model: a stagnant cap above the obstacle (nonzero
