@@ -254,10 +254,10 @@ class CoulombPlastic(_FrictionBase):
         gamma:  xi = dev D(u) + lambda / r,  gamma = max(0, 1 - tau_y / (r |xi|)) xi
         lambda: lambda += r (dev D(u) - gamma)                                         (C2)
     until |dev D(u) - gamma| and the change of gamma over the iteration are both <= tol
-    |dev D(u)| (L2 over the mesh; the primal and dual residuals of ADMM), or max_it.  Where the stress
-    a region needs stays below tau_y, gamma = 0 exactly: it is rigid, without the regularised
-    model's creep.  r = max(rho_w) h^2 / dt (h the mean cell size) balances the two operators;
-    gamma and lambda are kept from step to step (a warm start).
+    |dev D(u)| (L2 over the mesh; the primal and dual residuals of ADMM), or max_it.  Where
+    the stress a region needs stays below tau_y, gamma = 0 exactly: it is rigid, without the
+    regularised model's creep.  r = max(rho_w) h^2 / dt (h the mean cell size) balances the
+    two operators; gamma and lambda are kept from step to step (a warm start).
 
     Wall friction (``mu_wall`` given): the rough boundaries hold the beads by Coulomb's law
     instead of sticking: a bead slides along the wall where the tangential traction reaches
