@@ -27,10 +27,8 @@ The diagnosis, step by step (``diagnose``):
    run: eq. (M1) applied to the base run's profiles, minimised over its parameter.
 4. The `refine` best solver candidates are refined: the profile is modelled piecewise-linearly
    in q through all of the candidate's runs, chi^2 minimised on that model (grid, then
-   scipy.optimize.minimize_scalar), the case run at the minimum; where the minimum is a run
-   already (within 3 % of the range: the interpolant's kink), at the midpoint of the
-   neighbouring interval the model rates better, until that interval is narrower than 6 % of
-   the range (or `max_runs` runs).  A refined candidate's
+   scipy.optimize.minimize_scalar), the case run at the minimum, until the minimum lands
+   within 3 % of the range of a run already made (or `max_runs` runs).  A refined candidate's
    chi^2 and Delta are those of its best real run.
 5. Decision, on chi^2 / B (B = max(1, chi^2_best / dof), the Birge ratio: the noise scaled up
    when the best fit is worse than the errors say): the best candidate is the cause if it
@@ -501,31 +499,17 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
 
 
 def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log):
-    """Stage 3 for one solver candidate: runs at the piecewise-linear model's minimum.
-
-    Where that minimum is a run already (the interpolant's kink: a curved response between
-    coarse runs puts it there), the next run bisects the neighbouring interval whose midpoint
-    the model rates better, so the bracket around the minimum shrinks; the loop stops when both
-    neighbouring intervals are narrower than 6 % of the range."""
+    """Stage 3 for one solver candidate: runs at the piecewise-linear model's minimum."""
     e = EFFECTS[n]
     lo_u, hi_u = e.u_bounds()
     evals = list(res["evals"])
     n_runs = res["runs"]
-    close = 0.03 * (hi_u - lo_u)
-
-    def chi2_at(u):
-        return metric.chi2(_interp_model(evals, u))
-
     for _ in range(max_runs):
-        u, _c = _minimise_1d(chi2_at, lo_u, hi_u)
-        us = [ue for ue, _ in evals]
-        i = int(np.argmin([abs(u - ue) for ue in us]))
-        if abs(u - us[i]) < close:
-            mids = [0.5 * (us[j] + us[j + 1]) for j in (i - 1, i)
-                    if 0 <= j < len(us) - 1 and us[j + 1] - us[j] > 2 * close]
-            if not mids:
-                break
-            u = min(mids, key=chi2_at)
+        u, _c = _minimise_1d(lambda u: metric.chi2(_interp_model(evals, u)),
+                             lo_u, hi_u)
+        near = min(abs(u - ue) for ue, _ in evals)
+        if near < 0.03 * (hi_u - lo_u):
+            break
         q = e.from_u(u)
         c = apply_effects(case, {n: q})
         d = runs_dir / f"{n}={q:.6g}"
