@@ -195,10 +195,8 @@ def test_loose_bed_has_no_frictional_strength(model):
     1e-5 for coulomb (ALG2 stops at tol = 1e-6 of its primal and dual residuals: measured
     3.6e-7); held: below a thousandth of a free fall's speed (coulomb; schaeffer creeps below
     gamma_0 b, as above)."""
-    # the threshold is built from the yield expression, so set it before the forms: a fresh slab
-    ts, ubar, _, _ = _slab(2.0 if model != "coulomb_wall" else 3.0, 40, model,
-                           p_min_ratio=1.001)
+    held = 3.0 if model == "coulomb_wall" else 2.0      # the walls' hold over the weight
+    ts, ubar, _, _ = _slab(held, 40, model, p_min_ratio=1.001)
     assert ubar[-1] == pytest.approx(-9.81 * ts[-1], rel=1e-9 if model == "schaeffer" else 1e-5)
-    ts, ubar, _, _ = _slab(2.0 if model != "coulomb_wall" else 3.0, 40, model,
-                           p_min_ratio=0.999)
+    ts, ubar, _, _ = _slab(held, 40, model, p_min_ratio=0.999)
     assert abs(ubar[-1]) < (0.1 * W / 2 if model == "schaeffer" else 1e-3 * 9.81 * ts[-1])
