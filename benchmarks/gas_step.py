@@ -1,6 +1,6 @@
 """Gas-phase cost: wall time per GasSolver step and per linear solve, dense regime.
 
-The mesh is the paper's 2D channel (fempic.geometry.create_domain of the case, default
+The mesh is the paper's 2D channel (fempic.fem.geometry.create_domain of the case, default
 demos/cases/cylinder.toml) at each --sizes value of mesh.size.  The gas sees a dense bed:
 eps_p = 0.55 (eps_g = 0.45) with 5 % cell-to-cell noise, beta from the Ergun branch (eq. 7) at a
 slip of 2 cm/s, f_p = beta (v_g^n - v_p) with v_p = (0, -2 cm/s) (particles flowing down); the
@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from fempic.case import load_case  # noqa: E402
 from fempic.gas import GasSolver  # noqa: E402
-from fempic.geometry import TAGS, create_domain  # noqa: E402
+from fempic.fem.geometry import TAGS, create_domain  # noqa: E402
 
 EPS_P, SLIP = 0.55, 0.02
 

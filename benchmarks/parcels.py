@@ -6,7 +6,7 @@ push (linear drag towards the gas, pressure gradient, gravity), the wall step (t
 parcel from its old to its new position, reflections, exits), and the projection of eps_p
 with the conservative filter.  Also micro-timings of the three guide operations: locating
 1e5 points by the walk from their previous cells, depositing 1e5 parcels, evaluating a P2
-vector at 1e5 points.  The mesh is the paper's 2D channel (fempic.geometry.create_domain of the
+vector at 1e5 points.  The mesh is the paper's 2D channel (fempic.fem.geometry.create_domain of the
 case); if that cannot be built, a rectangle of the channel's size and cell count (said in the
 output).  Prints a table, then one JSON object on the last line.
 
@@ -29,12 +29,12 @@ sys.path.insert(0, str(ROOT))
 
 import dolfinx.fem as fem  # noqa: E402
 
-from fempic import compat  # noqa: E402
-from fempic.interpolation import Interpolator  # noqa: E402
-from fempic.locate import CellGeometry, Locator  # noqa: E402
-from fempic.parcels import Parcels  # noqa: E402
-from fempic.projection import Projector  # noqa: E402
-from fempic.walls import RestitutionWalls  # noqa: E402
+from fempic.fem import compat  # noqa: E402
+from fempic.fem.interpolation import Interpolator  # noqa: E402
+from fempic.fem.locate import CellGeometry, Locator  # noqa: E402
+from fempic.particles.parcels import Parcels  # noqa: E402
+from fempic.fem.projection import Projector  # noqa: E402
+from fempic.particles.walls import RestitutionWalls  # noqa: E402
 
 G = np.array([0.0, -9.81])
 
@@ -45,7 +45,7 @@ def build_mesh(case_path, comm):
     case = load_case(case_path)
     g = case.geometry
     try:
-        from fempic.geometry import create_domain
+        from fempic.fem.geometry import create_domain
         dom = create_domain(case, comm)
         return dom.mesh, dom.facet_tags, g.depth, case.projection.length, case.walls, \
             f"create_domain({Path(case_path).name})"

@@ -40,7 +40,8 @@ Run from the repository root:
 from mpi4py import MPI
 
 from fempic.run import run_case
-from fempic.study import PAPER, demo_case, demo_parser, format_summary
+from fempic.run import format_summary
+from fempic.study.demo import PAPER, demo_case, demo_parser
 
 parser = demo_parser("cylinder", __doc__ or "cylinder demo")
 args, _ = parser.parse_known_args()

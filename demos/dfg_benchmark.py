@@ -43,7 +43,7 @@ import gmsh
 import numpy as np
 from mpi4py import MPI
 
-from fempic import compat
+from fempic.fem import compat
 from fempic.gas import GasSolver
 
 parser = argparse.ArgumentParser(description="DFG 2D-1 benchmark with fempic.gas")

@@ -30,7 +30,7 @@ candidates.png, runs/).
 # # The data
 #
 # `fempic synthesize` does what this cell does: run the case with the hidden effect switched
-# on (fempic.effects: a parameter effect sets its case key, a physics effect switches its
+# on (fempic.study.effects: a parameter effect sets its case key, a physics effect switches its
 # solver term on, a measurement effect is applied to the profiles by eq. M1), and sample the
 # lateral profiles as the rig's camera does, with relative noise.  The data are made with
 # another particle seed than the diagnosis' own runs, so that their run-to-run noise is not the
@@ -43,15 +43,17 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from fempic import diagnosis, plots
+from fempic.observe import plots
+from fempic.study import diagnosis
 from fempic.case import apply_overrides
-from fempic.effects import split_effects
-from fempic.measured import read_measured, write_measured
-from fempic.study import demo_case, demo_parser, runner
+from fempic.study.effects import split_effects
+from fempic.observe.measured import read_measured, write_measured
+from fempic.study.demo import demo_case, demo_parser
+from fempic.study.runner import runner
 
 parser = demo_parser("diagnose", __doc__ or "diagnosis demo")
 parser.add_argument("--effect", default="side_wall_friction=0.3", metavar="NAME=VALUE",
-                    help="the hidden effect (fempic.effects names; 'none' for none)")
+                    help="the hidden effect (fempic.study.effects names; 'none' for none)")
 parser.add_argument("--noise", type=float, default=0.02, help="relative camera noise (0.02)")
 parser.add_argument("--data-seed", type=int, default=7, help="particle seed of the data (7)")
 parser.add_argument("--refine", type=int, default=2, help="candidates refined by runs (2)")

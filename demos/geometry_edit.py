@@ -43,9 +43,10 @@ import meshio
 from mpi4py import MPI
 
 from fempic.case import load_case
-from fempic.geometry import GEO_FILE, gmsh_parameters, write_msh
+from fempic.fem.geometry import GEO_FILE, gmsh_parameters, write_msh
 from fempic.run import run_case
-from fempic.study import demo_case, demo_parser, format_summary
+from fempic.run import format_summary
+from fempic.study.demo import demo_case, demo_parser
 
 parser = demo_parser("geometry_edit", __doc__ or "geometry demo")
 parser.add_argument("--mesh-only", action="store_true", help="mesh the variants, run nothing")
@@ -82,7 +83,7 @@ if comm.rank == 0:
         case = load_case(cases_dir / "cylinder.toml", overrides + list(args.overrides))
         n_fempic = triangles(write_msh(case, out / f"{name}.msh"))
         # ## The same mesh from the shell
-        # fempic.geometry.gmsh_parameters(case) gives exactly the numbers the .geo takes, so
+        # fempic.fem.geometry.gmsh_parameters(case) gives exactly the numbers the .geo takes, so
         # `gmsh -setnumber` with them builds the same mesh without Python.
         n_cli = "-"
         if have_gmsh:

@@ -35,7 +35,8 @@ Outputs in results/plate/ (or --out).
 from mpi4py import MPI
 
 from fempic.run import run_case
-from fempic.study import PAPER, demo_case, demo_parser, format_summary
+from fempic.run import format_summary
+from fempic.study.demo import PAPER, demo_case, demo_parser
 
 parser = demo_parser("plate", __doc__ or "plate demo")
 args, _ = parser.parse_known_args()

@@ -31,7 +31,7 @@ Outputs in results/same_flux/ (same_flux.json, same_flux.png, one directory per 
 # calibrated on the mass flux alone can be 28-46 % wrong in velocity.
 #
 # Here the combinations are *found*, not listed: for each eps_cp, f(p_s) = m_dot(eps_cp, p_s) /
-# m_dot_standard - 1 is driven to |f| <= 2 % by `fempic.study.secant_log` (a secant on log p_s,
+# m_dot_standard - 1 is driven to |f| <= 2 % by `fempic.study.calibration.secant_log` (a secant on log p_s,
 # false position once the root is bracketed, at most `--max-evals` simulations), starting from
 # the paper's p_s.  m_dot rises with p_s in the paper, so the second point is 3x above or below
 # the first by the sign of f.
@@ -44,9 +44,11 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from fempic import observables as obs
+from fempic.observe import observables as obs
 from fempic.case import apply_overrides
-from fempic.study import PAPER, demo_case, demo_parser, runner, secant_log, workers_for
+from fempic.study.calibration import secant_log
+from fempic.study.demo import PAPER, demo_case, demo_parser
+from fempic.study.runner import runner, workers_for
 
 parser = demo_parser("same_flux", __doc__ or "same-flux demo")
 parser.add_argument("--eps-cp", default="0.60,0.62,0.64", metavar="E1,E2,...",

@@ -14,8 +14,8 @@
                      [--x0 V] [--x1 V] [--tol 0.02] [--max-evals 4] [--bounds LO,HI] [--out DIR]
 
 The case is loaded and validated here, before anything runs: a bad case file or `--set`
-prints the CaseError on stderr and exits with status 2.  `mesh` is implemented here; the
-other commands dispatch lazily to the modules that implement them, with the parsed
+prints the CaseError on stderr and exits with status 2.  `mesh` and `run` are a few lines
+here; the other commands dispatch to the modules that implement them, with the parsed
 ``argparse.Namespace``, which always carries:
 
     args.command     the sub-command name
@@ -24,16 +24,15 @@ other commands dispatch lazily to the modules that implement them, with the pars
     args.overrides   the raw `--set` strings, in order
     args.out         output directory (pathlib.Path; commands that write a directory)
 
-and per command (see each sub-parser's help): run -> fempic.simulation.run_case(case, out_dir)
-(or fempic.run.run_case when fempic.simulation has none);
-synthesize -> fempic.diagnosis.synthesize_cmd(args) (args.effects: dict name -> value,
-args.noise, args.seed, args.output); compare / diagnose -> fempic.diagnosis.compare_cmd /
+and per command (see each sub-parser's help): run -> fempic.run.run_case(case, out_dir);
+synthesize -> fempic.study.diagnosis.synthesize_cmd(args) (args.effects: dict name -> value,
+args.noise, args.seed, args.output); compare / diagnose -> fempic.study.diagnosis.compare_cmd /
 diagnose_cmd (args.measured: list of paths, args.piv_offset, args.piv_scale, args.piv_flip_y;
 diagnose also args.candidates, args.hold_out, args.refine, args.max_runs, args.runs);
-sweep -> fempic.study.sweep_cmd (args.param, args.values: list, args.measured);
-sensitivity -> fempic.study.sensitivity_cmd (args.params: list of dotted keys, args.rel);
-calibrate -> fempic.calibration.calibrate_cmd (args.target, args.param, args.x0, args.x1,
-args.tol, args.max_evals, args.bounds, args.measured).
+sweep -> fempic.study.sweep.sweep_cmd (args.param, args.values: list, args.measured);
+sensitivity -> fempic.study.sweep.sensitivity_cmd (args.params: list of dotted keys,
+args.rel); calibrate -> fempic.study.calibration.calibrate_cmd (args.target, args.param,
+args.x0, args.x1, args.tol, args.max_evals, args.bounds, args.measured).
 Each returns an exit status (None counts as 0).
 """
 from __future__ import annotations
@@ -214,48 +213,26 @@ def _default_out(args) -> Path:
     return Path("results") / f"{stem}{suffix}"
 
 
-def _lazy(module: str, name: str, command: str):
-    try:
-        mod = importlib.import_module(module)
-    except ImportError as e:
-        raise _Unavailable(f"fempic {command}: needs {module}.{name}, which cannot be imported "
-                           f"({type(e).__name__}: {e})") from None
-    fn = getattr(mod, name, None)
-    if fn is None:
-        raise _Unavailable(f"fempic {command}: {module} has no {name}() yet")
-    return fn
-
-
-class _Unavailable(RuntimeError):
-    pass
-
-
 def _cmd_mesh(args) -> int:
-    from fempic.geometry import write_msh
+    from fempic.fem.geometry import write_msh
     path = write_msh(args.case, args.output, verbose=args.verbose)
     print(f"wrote {path} (dim {args.case.geometry.dim}, obstacle {args.case.obstacle.shape})")
     return 0
 
 
 def _cmd_run(args) -> int:
-    try:
-        run_case = _lazy("fempic.simulation", "run_case", "run")
-    except _Unavailable as first:
-        try:  # the time loop's driver may live beside the Simulation class
-            run_case = _lazy("fempic.run", "run_case", "run")
-        except _Unavailable:
-            raise first from None
+    from fempic.run import run_case
     run_case(args.case, args.out)
     return 0
 
 
 _DISPATCH = {
-    "synthesize": ("fempic.diagnosis", "synthesize_cmd"),
-    "compare": ("fempic.diagnosis", "compare_cmd"),
-    "diagnose": ("fempic.diagnosis", "diagnose_cmd"),
-    "sweep": ("fempic.study", "sweep_cmd"),
-    "sensitivity": ("fempic.study", "sensitivity_cmd"),
-    "calibrate": ("fempic.calibration", "calibrate_cmd"),
+    "synthesize": ("fempic.study.diagnosis", "synthesize_cmd"),
+    "compare": ("fempic.study.diagnosis", "compare_cmd"),
+    "diagnose": ("fempic.study.diagnosis", "diagnose_cmd"),
+    "sweep": ("fempic.study.sweep", "sweep_cmd"),
+    "sensitivity": ("fempic.study.sweep", "sensitivity_cmd"),
+    "calibrate": ("fempic.study.calibration", "calibrate_cmd"),
 }
 
 
@@ -278,13 +255,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "run":
             return _cmd_run(args)
         module, name = _DISPATCH[args.command]
-        return int(_lazy(module, name, args.command)(args) or 0)
+        return int(getattr(importlib.import_module(module), name)(args) or 0)
     except CaseError as e:
         print(f"fempic: error: {e}", file=sys.stderr)
         return 2
-    except _Unavailable as e:
-        print(str(e), file=sys.stderr)
-        return 1
     except KeyboardInterrupt:
         print("fempic: interrupted", file=sys.stderr)
         return 130

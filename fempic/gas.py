@@ -38,11 +38,10 @@ import time
 import numpy as np
 import ufl
 from dolfinx import fem
-from dolfinx.fem import petsc as fpetsc
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from fempic import compat
+from fempic.fem import compat
 
 # Defaults tuned for the dense regime, where mass and drag dominate the momentum matrix
 # (benchmarks/gas_step.py); for convection- or viscosity-dominated flows (DFG) bjacobi/ILU or
@@ -66,8 +65,8 @@ def _positive(name, value):
 class GasSolver:
     """Gas phase of the MP-PIC model, eqs (1)-(2), by the scheme in the module docstring.
 
-    The caller writes eps_g, eps_g_n, beta and f_p (``.x.array``) before each ``step()`` and
-    rolls eps_g_n itself.  noslip_tags: v = 0; slip_tags: v . n = 0 on axis-aligned walls;
+    The coupled step hands over the particle side with :meth:`set_coupling` (eps_g, beta,
+    f_p, j_p) and :meth:`roll_eps_g` (eps_g^n <- eps_g) before each ``step()``.  noslip_tags: v = 0; slip_tags: v . n = 0 on axis-aligned walls;
     velocity_tags: {tag: callable(x) -> (gdim, N) array}; pressure_tags: {tag: p in Pa}.
     petsc_options: {"momentum"|"pressure"|"correction": {PETSc option: value}} over the defaults.
     convection: keep the (u^n . grad) u* term; rotational: chi of step 3 (0 switches it off).
@@ -122,7 +121,7 @@ class GasSolver:
         for tag, value in pressure_tags.items():
             dofs = fem.locate_dofs_topological(Q, fdim, facet_tags.find(tag))
             self._p_dofs[tag] = dofs
-            bcp.append(fem.dirichletbc(PETSc.ScalarType(0), dofs, Q))
+            bcp.append(compat.dirichlet_bc_on_dofs(0.0, dofs, Q))
             self.p.x.array[dofs] = value
         self._bcp = bcp
 
@@ -173,11 +172,11 @@ class GasSolver:
         self._L1, self._L2, self._L3 = fem.form(L1), fem.form(L2), fem.form(L3)
         self._Lflux = fem.form(Lflux)
         self._ds, self._n, self._rho, self._g, self._convection = ds, n, rho, g, convection
-        self._A1 = fpetsc.create_matrix(self._a1)
-        self._A2 = fpetsc.create_matrix(self._a2)
+        self._A1 = compat.petsc_create_matrix(self._a1)
+        self._A2 = compat.petsc_create_matrix(self._a2)
         self._A3 = compat.assemble_matrix(self._a3, self._bcu)  # no coefficients: once
-        self._b1, self._b2 = fpetsc.create_vector(self._L1), fpetsc.create_vector(self._L2)
-        self._b3, self._bflux = fpetsc.create_vector(self._L3), fpetsc.create_vector(self._Lflux)
+        self._b1, self._b2 = compat.petsc_create_vector(self._L1), compat.petsc_create_vector(self._L2)
+        self._b3, self._bflux = compat.petsc_create_vector(self._L3), compat.petsc_create_vector(self._Lflux)
         self._nullspace = None
         if not pressure_tags:  # closed domain: pressure up to a constant
             self._nullspace = PETSc.NullSpace().create(constant=True, comm=mesh.comm)
@@ -218,7 +217,7 @@ class GasSolver:
         for i in range(self.gdim):
             Vi = self.V.sub(i)
             dofs = fem.locate_dofs_topological(Vi, fdim, facets[axis == i])
-            bcs.append(fem.dirichletbc(PETSc.ScalarType(0), dofs, Vi))
+            bcs.append(compat.dirichlet_bc_on_dofs(0.0, dofs, Vi))
         return bcs
 
     def _make_solvers(self, petsc_options):
@@ -243,6 +242,19 @@ class GasSolver:
         return ksps
 
     # -- public ----------------------------------------------------------------------------------
+    def set_coupling(self, eps_g=None, beta=None, f_p=None, j_p=None):
+        """The particle side of the next step, as arrays of the Functions' dofs (owned and
+        ghosts): gas fraction eps_g (P1), implicit drag coefficient beta (P1, kg/(m^3 s)), the
+        parcels' implicit drag source f_p and volume flux j_p = eps_p v_p (P1 vectors).
+        Omitted ones keep their values."""
+        for f, a in ((self.eps_g, eps_g), (self.beta, beta), (self.f_p, f_p), (self.j_p, j_p)):
+            if a is not None:
+                f.x.array[:] = a
+
+    def roll_eps_g(self):
+        """eps_g^n <- eps_g: the gas fraction of the step just made becomes the old level."""
+        self.eps_g_n.x.array[:] = self.eps_g.x.array
+
     def set_dt(self, dt):
         self._dt.value = _positive("dt", dt)
 
@@ -255,7 +267,7 @@ class GasSolver:
 
     def _solve(self, name, b, x):
         ksp = self._ksp[name]
-        ksp.solve(b, x.vector)
+        ksp.solve(b, compat.petsc_vector(x))
         if ksp.getConvergedReason() < 0:
             raise RuntimeError(f"GasSolver: {name} solve diverged (KSP reason "
                                f"{ksp.getConvergedReason()}, {ksp.getIterationNumber()} its)")

@@ -2,7 +2,7 @@
 
 The loop samples the parcels as the rig's camera does (every `observe.sample_interval` s, a
 frame), keeps the discharge ledger, decides afterwards when the flow became quasi-steady (from
-the m_dot series, fempic.observables.detect_quasi_steady) and averages only what came after.
+the m_dot series, fempic.observe.observables.detect_quasi_steady) and averages only what came after.
 
 Outputs in the run directory: summary.json, profiles.csv (readable back as measured data),
 fields.xdmf (gas velocity and pressure, gas fraction eps_g, packing stress phi), parcels/parcels_NNNNN.xdmf
@@ -13,13 +13,14 @@ from __future__ import annotations
 import sys
 import time as _time
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 from mpi4py import MPI
 
-from fempic import observables as obs
+from fempic.observe import observables as obs
 from fempic.case import Case, case_to_dict
-from fempic.output import FieldWriter, ParcelWriter, write_json
+from fempic.observe.output import FieldWriter, ParcelWriter, write_json
 from fempic.simulation import Simulation
 
 
@@ -180,7 +181,7 @@ def run_case(case: Case, out_dir=None, comm=MPI.COMM_WORLD, progress=True, write
 
 def write_outputs(out, case, summary, rows, field, meter):
     """profiles.csv (as measured data) and the PNG plots."""
-    from fempic import measured, plots
+    from fempic.observe import measured, plots
     meta = {"mass_flux": summary["mass_flux"], "mass_flux_err": summary["mass_flux_err"],
             "k": summary["k"], "source": "fempic run"}
     measured.write_profiles_csv(out / "profiles.csv", rows, meta)
@@ -191,3 +192,33 @@ def write_outputs(out, case, summary, rows, field, meter):
     t_end = summary["sampling_window"][1]
     tw, mw = meter.series(flux_window(case, t_end), 0.0, t_end)
     plots.plot_timeseries(tw, mw, summary["sampling_window"][0], out / "m_dot.png")
+
+
+def format_summary(summary: Mapping, out=None) -> str:
+    """The key results of one run as text (m_dot, k, zones, quasi-steady state, mass balance)."""
+    mb, z, qs = summary["mass_balance"], summary.get("zones") or {}, summary["quasi_steady"]
+    err = summary.get("mass_flux_err")
+    lines = [f"m_dot = {summary['mass_flux']:.4g}"
+             + (f" +- {err:.2g}" if err is not None and np.isfinite(err) else "")
+             + " kg/(m^2 s)   (sampled over t = "
+             f"{summary['sampling_window'][0]:.3g} .. {summary['sampling_window'][1]:.3g} s)",
+             f"k = v_peak / v_far = {summary['k']:.3f}   (v_peak "
+             f"{summary['k_detail']['v_peak']:.3g} m/s, v_far {summary['k_detail']['v_far']:.3g}"
+             " m/s)",
+             f"quasi-steady: {'reached at t = %.3g s' % qs['t_start'] if qs.get('reached') else 'NOT reached (window = the last sample_window)'}"]
+    if z.get("stagnant") is not None:
+        s, sl, se = z["stagnant"], z["slip_shear"], z["separation"]
+        lines += [f"stagnant zone above: area {s['area'] * 1e6:.3g} mm^2, height "
+                  f"{s['height'] * 1e3:.3g} mm (slowest cell on the obstacle's top: "
+                  f"{100 * s.get('v_min_frac', float('nan')):.3g} % of v_far)",
+                  f"slip-shear zone beside: width {sl['width'] * 1e3:.3g} mm",
+                  f"separation zone below: area {se['area'] * 1e6:.3g} mm^2, length "
+                  f"{se['length'] * 1e3:.3g} mm ({se['criterion']})"]
+    lines.append(f"mass balance: injected {mb['injected']:.5g} kg = inside {mb['inside']:.5g} + "
+                 f"exited {mb['exited']:.5g} + lost {mb['lost']:.3g} kg")
+    lines.append(f"{summary['steps']} steps, {summary['cells']} cells, {summary['parcels']} "
+                 f"parcels, {summary['ranks']} rank(s), {summary['wall_time_s']:.0f} s wall")
+    if out is not None:
+        lines.append(f"outputs in {out}/: summary.json, profiles.csv, profiles.png, field.png, "
+                     "eps_p.png, m_dot.png")
+    return "\n".join(lines)

@@ -10,41 +10,35 @@ One step, dt, in the order the data flows (paper eqs 1-9):
 3. **predictor** (eq 4 without the stress): backward Euler in the drag,
    v* = (v + dt (D v_g + g' - grad p / rho_p)) / (1 + D dt); the implicit drag coefficient
    beta = sum m_p D / V and the particle momentum sum m_p D v* / V are deposited, so that the
-   gas feels -beta (v_g^{n+1} - v_p): drag implicit on both sides.  (A deferred-correction
-   form, -beta (v^{n+1} - v^n) - F_p, conserves the exchange to round-off but leaves the gas
-   velocity modes that the P1 deposit cannot see undamped; in a dense bed they grew without
-   bound, so fempic takes the fully implicit form.  For a uniform gas velocity the two sides
-   are equal and opposite to round-off; otherwise they differ by the P2 -> parcel -> P1
-   interpolation, O(h^2).)
-   Collision damping (eq. 3's right-hand side, fempic.damping; on in the shipped cases)
+   gas feels -beta (v_g^{n+1} - v_p): drag implicit on both sides (the deferred-correction
+   form -beta (v^{n+1} - v^n) - F_p leaves the gas velocity modes that the P1 deposit cannot
+   see undamped, and in a dense bed they grow without bound; docs/coupling.md).  For a uniform
+   gas velocity the two sides are equal and opposite to round-off; otherwise they differ by
+   the P2 -> parcel -> P1 interpolation, O(h^2).
+   Collision damping (eq. 3's right-hand side, fempic.models.damping; on in the shipped cases)
    relaxes v* towards the local mass-averaged particle velocity here, with the local mean
    square fluctuation for the estimated collision time.
-   Optional model extension (``walls.mu_w`` > 0, fempic.friction): Coulomb friction against
+   Optional model extension (``walls.mu_w`` > 0, fempic.models.wall_friction): Coulomb friction against
    the front and back walls of the quasi-2D gap acts on v* here, before the move, with the
    previous step's granular pressure phi, so that a parcel it holds does not move;
 4. **move and walls**: x* = x + dt v*, reflections with r_n, r_t, exits counted, migration;
 5. **feed**: the silo tops up the feed band, with no more parcels than have left;
 6. **packing** (eq 9's gradient, implicit): the predicted, filtered eps* is projected (with
    ``packing.eps_sub`` > 0 plus the unfiltered deposit's excess above eps_sub, so that a clump
-   below the filter scale is seen: fempic.stress.sub_filter_target), the
-   implicit granular-pressure equation (fempic.stress, phi = 0 on the open orifice) gives
+   below the filter scale is seen: fempic.models.stress.sub_filter_target), the
+   implicit granular-pressure equation (fempic.models.stress, phi = 0 on the open orifice) gives
    phi = tau_p(eps^{n+1}); each parcel's velocity gets du = -dt grad(phi) / ((1 + D dt) rho_p
    eps_p) and its position moves by dt du, the same du: the velocity a parcel keeps is the
-   one it moved with.  (fempic moved the positions with grad(F^-1 phi) before, F the
-   projection's filter, so that the filtered eps_p realised the packing's target exactly; the
-   velocity and the displacement then differed: a still bed kept a stored v_y of -5.8 mm/s,
-   and a draining bed discharged 2.0 times faster (1.6 times in vacuum) than with one
-   correction.  docs/coupling.md has the numbers.)
+   one it moved with (a displacement that differs from the velocity leaves a still bed with a
+   stored velocity; docs/coupling.md).
    Optional model extension (``frictional.model = "schaeffer"`` or ``"coulomb"``,
-   fempic.frictional): the Coulomb shear stress of the dense bed, sin(phi_f) phi at yield with
+   fempic.models.frictional): the Coulomb shear stress of the dense bed, sin(phi_f) phi at yield with
    this step's phi, implicit vector solves on P1 for the mass-averaged particle velocity
    (regularised: one; rate independent: augmented-Lagrangian iterations); its FLIP increment
    dv acts on the packed velocity here and the parcels move by dt dv.  After the packing, not
    before the move: the packing's correction is a potential flow, isotropic and frictionless,
-   so, applied after the friction, it undid the rigidity of a region below yield: on the
-   reduced case's cylinder the friction held the cap and the packing pushed it about at
-   0.38 v_far each step, a cap that circulated at 19-25 % of v_far (docs/models.md,
-   "Frictional shear stress", "Where in the step");
+   so applied after the friction it would undo the rigidity of a region below yield
+   (docs/models.md, "Where in the step");
 7. **parcels -> mesh**: eps_p, so eps_g = 1 - eps_p, and the particle volume flux eps_p v_p,
    whose divergence is d(eps_g)/dt in the gas continuity equation;
 8. **gas step** (fempic.gas), without convection: in the dense regime the gas inertia
@@ -55,34 +49,26 @@ from __future__ import annotations
 
 import math
 import time as _time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from mpi4py import MPI
 
-from fempic import compat
 from fempic.case import Case
-from fempic.damping import make_damping
-from fempic.drag import make_drag
-from fempic.feed import SiloFeed
-from fempic.friction import make_side_wall_friction
-from fempic.frictional import make_frictional
+from fempic.errors import MassBalanceError
+from fempic.fem.geometry import TAGS, create_domain
+from fempic.fem.interpolation import Interpolator
+from fempic.fem.locate import CellGeometry, Locator
 from fempic.gas import GasSolver
-from fempic.geometry import TAGS, create_domain
-from fempic.interpolation import Interpolator
-from fempic.locate import CellGeometry, Locator
-from fempic.migration import migrate, migration_flags
-from fempic.outlet import Discharge, make_outlet
-from fempic.parcels import Parcels
-from fempic.projection import Projector
-from fempic.stress import make_packing, make_stress, packing_coefficient
-from fempic.walls import make_walls
+from fempic.particles.feed import SiloFeed
+from fempic.particles.migration import migrate, migration_flags
+from fempic.particles.outlet import Discharge
+from fempic.particles.parcels import Parcels
+from fempic.registry import family
+
+__all__ = ["Simulation", "Ledger", "MassBalanceError", "G"]
 
 G = 9.81
-
-
-class MassBalanceError(RuntimeError):
-    """injected != inside + exited: a parcel was lost or duplicated."""
 
 
 @dataclass
@@ -92,7 +78,6 @@ class Ledger:
     injected_kg: float = 0.0
     exited_n: int = 0
     exited_kg: float = 0.0
-    history: list = field(default_factory=list)
 
     def inject(self, n, kg):
         self.injected_n += int(n)
@@ -130,11 +115,12 @@ class Simulation:
         mesh = self.domain.mesh
         self.gdim = mesh.geometry.dim
         self.depth = geo.depth if self.gdim == 2 else None
-        self.outlet = make_outlet(case)
+        self.outlet = family("outlet").create(case.outlet)
         bnd = self.outlet.boundaries(TAGS, self.gdim)
         present = set(np.unique(self.domain.facet_tags.values).tolist())
         present = set().union(*comm.allgather(present))
         self.boundaries = bnd
+        solver = case.solver
         # gauge pressure above ambient hydrostatics: the gas carries no gravity term
         self.gas = GasSolver(
             mesh, self.domain.facet_tags, rho_g=case.gas.density, mu_g=case.gas.viscosity,
@@ -142,27 +128,29 @@ class Simulation:
             noslip_tags=tuple(t for t in bnd["noslip"] if t in present),
             pressure_tags=bnd["pressure"], velocity_tags=bnd["velocity"],
             particle_flux=True, implicit_drag=True, convection=False,
-            petsc_options={k: getattr(case.solver, k) for k in ("momentum", "pressure", "correction")})
+            petsc_options={k: getattr(solver, k) for k in ("momentum", "pressure", "correction")})
         self.cg = CellGeometry(mesh, self.domain.facet_tags)
         self.locator = Locator(self.cg)
         self.interp = Interpolator(self.cg)
-        self.proj = Projector(mesh, self.gas.Q, depth=self.depth,
-                              length=case.projection.length if case.projection.model == "filtered"
-                              else 0.0, cg=self.cg)
-        self.drag = make_drag(case.drag.model, **case.drag.coeffs)
-        st = case.stress
-        self.stress = make_stress(st.model, par.eps_cp, p_s=st.p_s, beta=st.beta, zeta=st.zeta,
-                                  **st.coeffs)
-        self.packing = make_packing(case.packing.model, self.stress, self.gas.Q,
-                                    rho_p=par.density, **self._packing_options())
-        self.damping = make_damping(case)
-        self.friction = make_side_wall_friction(case)
-        self.frictional = make_frictional(case, self.proj, self.domain.facet_tags, TAGS,
-                                          self.interp, stress=self.stress)
+        self.proj = family("projection").create(case.projection, mesh=mesh, Q1=self.gas.Q,
+                                                depth=self.depth, cg=self.cg,
+                                                petsc_options=solver.filter)
+        self.drag = family("drag").create(case.drag)
+        self.stress = family("stress").create(case.stress, eps_cp=par.eps_cp)
+        self.packing = family("packing").create(
+            case.packing, stress=self.stress, V=self.gas.Q, rho_p=par.density,
+            facet_tags=self.domain.facet_tags, open_tags=bnd["packing_open"],
+            petsc_options=solver.packing)
+        self.damping = family("damping").create(case.damping, eps_cp=par.eps_cp,
+                                                d=par.diameter)
+        self.frictional = family("frictional").create(
+            case.frictional, proj=self.proj, facet_tags=self.domain.facet_tags, tags=TAGS,
+            interp=self.interp, stress=self.stress, petsc_options=solver.frictional)
         # The silo above the inlet is full: parcels pushed up meet material, so for the parcels
         # the inlet is a wall (the gas sees ambient pressure there); they leave only below.
-        self.walls = make_walls(case, wall_tags=bnd["particle_walls"],
-                                exit_tags=bnd["particle_exits"])
+        self.walls = family("walls").create(case.walls, wall_tags=bnd["particle_walls"],
+                                            exit_tags=bnd["particle_exits"], depth=self.depth)
+        self.friction = self.walls.side_friction
         self.g_eff = np.zeros(self.gdim)
         self.g_eff[1] = -G * (1.0 - case.gas.density / par.density)
         self.rng = np.random.default_rng(par.seed + 7919 * comm.rank)
@@ -179,27 +167,13 @@ class Simulation:
                              np.random.default_rng(par.seed + 1))
         self.phi = None
         self.fed = 0          # parcels fed by the silo so far (global)
-        self._c = None
         self.filtered = self.proj.length > 0
         self.stats = {"wall_hits": 0, "reverted": 0, "migrated": 0, "packing_iterations": 0,
                       "frictional_iterations": 0}
         self._fill()
         self.deposit_eps()
-        self.gas.eps_g_n.x.array[:] = self.gas.eps_g.x.array
+        self.gas.roll_eps_g()
         self.timing["setup"] = _time.perf_counter() - t0
-
-    def _packing_options(self):
-        opts = dict(self.case.packing.coeffs)
-        if self.case.packing.model == "implicit":
-            if self.case.solver.packing:
-                opts["petsc_options"] = dict(self.case.solver.packing)
-            # the orifice is open: no granular pressure beyond it (phi = 0 there)
-            fdim = self.domain.mesh.topology.dim - 1
-            facets = np.concatenate([self.domain.facet_tags.find(t)
-                                     for t in self.boundaries["packing_open"]] + [[]])
-            opts["open_dofs"] = compat.dolfinx.fem.locate_dofs_topological(
-                self.gas.Q, fdim, facets.astype(np.int32))
-        return opts
 
     # -- initial state ---------------------------------------------------------------------
     def _fill(self):
@@ -233,12 +207,11 @@ class Simulation:
         self.discharge = Discharge(self.area)
         self.fed = 0
         self.phi = None
-        if self.frictional is not None:
-            self.frictional.reset()
+        self.frictional.reset()
         n = self._inject(np.asarray(x, float).reshape(-1, self.gdim),
                          np.asarray(v, float).reshape(-1, self.gdim), count_unclaimed_as_outside)
         self.deposit_eps()
-        self.gas.eps_g_n.x.array[:] = self.gas.eps_g.x.array
+        self.gas.roll_eps_g()
         return n
 
     def _inject(self, x, v, count_unclaimed_as_outside=False):
@@ -263,23 +236,13 @@ class Simulation:
         deposited again)."""
         eps = self.proj.eps_p(self.parcels) if raw is None else self.proj.filter(raw)
         self.eps_p = eps
-        self.gas.eps_g.x.array[:] = 1.0 - np.minimum(eps.x.array, 0.999)
+        self.gas.set_coupling(eps_g=1.0 - np.minimum(eps.x.array, 0.999))
         return eps
-
-    def _packing_coefficient(self, eps, beta):
-        """c = dt^2 / (rho_p (1 + D dt)) at the nodes, D = beta / (rho_p eps_p) the local
-        volume-averaged drag coefficient (fempic.stress.packing_coefficient)."""
-        rho_p = self.case.particles.density
-        if self._c is None:
-            self._c = compat.dolfinx.fem.Function(self.gas.Q)
-        D = beta.x.array / (rho_p * np.maximum(eps.x.array, 1e-8))
-        self._c.x.array[:] = packing_coefficient(self.dt, rho_p, D)
-        return self._c
 
     def _local_velocity_statistics(self, v, lam):
         """At each parcel: the local mass-averaged particle velocity v_bar and the mean square
         fluctuation <|v - v_bar|^2> (both deposited on P1 with the parcel masses, then
-        interpolated back), for collision damping (fempic.damping)."""
+        interpolated back), for collision damping (fempic.models.damping)."""
         p = self.parcels
         m = p.mass()
         mm = np.maximum(self.interp.value(self.proj.deposit(m, p, lam=lam), p.cell, lam), 1e-300)
@@ -337,7 +300,7 @@ class Simulation:
             eps_star = self.packing.sub_filter_target(eps_f, raw)
         else:
             eps_f = eps_star = self.deposit_eps()
-        self.phi = self.packing.solve(eps_star, dt, coef=self._packing_coefficient(eps_f, beta))
+        self.phi = self.packing.solve(eps_star, dt, coef=self.packing.coefficient(eps_f, beta, dt))
         self.stats["packing_iterations"] += getattr(self.packing, "iterations", 0)
         lam = self.locator.barycentric(p.x, p.cell)
         eps_here = self.interp.value(eps_star, p.cell, lam)
@@ -350,16 +313,14 @@ class Simulation:
         p.v = p.v + du
         self._move(dt * du)
         self.timing["parcels"] += _time.perf_counter() - tic
-        if self.frictional is not None:
+        if self.frictional.active:
             self._frictional_step(dt)
         tic = _time.perf_counter()
-        self.gas.eps_g_n.x.array[:] = self.gas.eps_g.x.array
+        self.gas.roll_eps_g()
         self.deposit_eps()
         p = self.parcels
         j_p = self.proj.deposit(p.volume()[:, None] * p.v, p, filtered=self.filtered)
-        self.gas.j_p.x.array[:] = j_p.x.array
-        self.gas.beta.x.array[:] = beta.x.array
-        self.gas.f_p.x.array[:] = f_p.x.array
+        self.gas.set_coupling(beta=beta.x.array, f_p=f_p.x.array, j_p=j_p.x.array)
         self.timing["coupling"] += _time.perf_counter() - tic
         tic = _time.perf_counter()
         g = self.gas.step()

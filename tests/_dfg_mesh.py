@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from fempic import compat
+from fempic.fem import compat
 
 GEO = Path(__file__).resolve().parents[1] / "meshes" / "dfg.geo"
 INLET, OUTLET, WALLS, CYLINDER = 2, 3, 4, 5

@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import dolfinx.mesh as dmesh  # noqa: E402
 
-from fempic import compat  # noqa: E402
+from fempic.fem import compat  # noqa: E402
 
 INLET, OUTLET, WALLS, OBSTACLE = 2, 3, 4, 5
 CENTRE, RADIUS = (0.5, 0.5), 0.2
@@ -95,7 +95,7 @@ def hole_mesh(comm=MPI.COMM_WORLD, h=0.06):
 
 def random_owned_parcels(cg, locator, n, rng, lo=0.0, hi=1.0):
     """Parcels (d = 1 mm, one bead each) at uniform random points in owned cells."""
-    from fempic.parcels import Parcels
+    from fempic.particles.parcels import Parcels
     x = rng.uniform(lo, hi, size=(n, cg.gdim))
     c = locator.search(x)
     ok = (c >= 0) & (c < cg.n_owned)
@@ -105,10 +105,10 @@ def random_owned_parcels(cg, locator, n, rng, lo=0.0, hi=1.0):
 
 
 def _check(mesh, ft, comm, rng, n, step):
-    from fempic.locate import CellGeometry, Locator
-    from fempic.migration import migrate
-    from fempic.projection import Projector
-    from fempic.walls import RestitutionWalls
+    from fempic.fem.locate import CellGeometry, Locator
+    from fempic.particles.migration import migrate
+    from fempic.fem.projection import Projector
+    from fempic.particles.walls import RestitutionWalls
     cg = CellGeometry(mesh, ft)
     loc = Locator(cg)
     ext = (cg.neighbour < 0) & (cg.nbr_rank < 0)             # exterior: all sides are tagged
@@ -131,7 +131,7 @@ def _check(mesh, ft, comm, rng, n, step):
     ids = np.concatenate(comm.allgather(p.id))
     inside = bool(np.all(loc.inside(p.x, p.cell)) and np.all(p.cell < cg.n_owned))
     # unknown-location round: forget every cell, migrate by search
-    from fempic.migration import migration_flags
+    from fempic.particles.migration import migration_flags
     p.cell[:] = -1
     mr2 = migrate(p, migration_flags(p, cg), cg, comm, locator=loc)
     inside2 = bool(np.all(loc.inside(p.x, p.cell)) and np.all(p.cell < cg.n_owned))
@@ -156,8 +156,8 @@ def _check(mesh, ft, comm, rng, n, step):
 
 def _check_interp(comm, rng):
     import dolfinx.fem as fem
-    from fempic.interpolation import Interpolator
-    from fempic.locate import CellGeometry, Locator
+    from fempic.fem.interpolation import Interpolator
+    from fempic.fem.locate import CellGeometry, Locator
     mesh, ft = hole_mesh(comm, h=0.1)
     cg = CellGeometry(mesh, ft)
     loc = Locator(cg)

@@ -4,7 +4,7 @@
 (20 mm x 40 mm channel, 5 mm feed and discharge sections, no obstacle, 6 mm orifice open,
 ~6350 parcels), runs N_STEPS steps (or argv[1]) and prints one JSON object on its last line
 (rank 0): the ranks, the global parcel count and mass at t = 0, m_dot over [T0, t_end] with
-its batch-means standard error (fempic.observables.MassFluxMeter.summary), and the mass
+its batch-means standard error (fempic.observe.observables.MassFluxMeter.summary), and the mass
 balance.
 """
 from __future__ import annotations

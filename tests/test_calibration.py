@@ -1,4 +1,4 @@
-"""Outlet calibration (fempic.calibration): the root-find against Beverloo's orifice law, the
+"""Outlet calibration (fempic.study.calibration): the root-find against Beverloo's orifice law, the
 reuse of earlier runs, and `fempic calibrate` end to end on a tiny case."""
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from fempic.calibration import calibrate
+from fempic.study.calibration import calibrate
 from fempic.case import CaseError, load_case
 from fempic.cli import main
 

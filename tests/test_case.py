@@ -70,16 +70,34 @@ def test_apply_overrides_accepts_strings_and_mappings():
 
 
 def test_model_coefficients():
+    """A family's section holds every coefficient its model declares, defaults filled in; an
+    optional one that is omitted stays absent (the model says what that means)."""
     c = load_case(SMALL, ["damping.model=relaxation", "damping.tau_D=2e-3", "walls.mu_w=0.3"])
-    assert c.damping.coeffs == {"tau_D": 2e-3}
-    assert c.walls.coeffs["mu_w"] == 0.3
-    assert load_case(None).walls.coeffs == {"mu_w": 0.0, "janssen_k": 1.0}   # friction off by default
-    # without tau_D the relaxation model estimates it: nothing is filled in
-    assert load_case(SMALL, ["damping.model=relaxation"]).damping.coeffs == {}
+    assert c.damping.coeffs == {"tau_D": 2e-3, "e": 0.9}
+    assert c.walls.mu_w == 0.3 and c.walls.coeffs["mu_w"] == 0.3
+    assert load_case(None).walls.coeffs == {"r_n": 0.9, "r_t": 0.99, "mu_w": 0.0,
+                                            "janssen_k": 1.0}   # friction off by default
+    # without tau_D the relaxation model estimates it: it is absent, and reads as None
+    relax = load_case(SMALL, ["damping.model=relaxation"]).damping
+    assert relax.coeffs == {"e": 0.9} and relax.tau_D is None
+    with pytest.raises(AttributeError, match="damping.tau_X"):
+        relax.tau_X
     with pytest.raises(CaseError, match=r"damping\.tau_D = 0\.0: must be > 0"):
         load_case(SMALL, ["damping.model=relaxation", "damping.tau_D=0"])
     with pytest.raises(CaseError, match=r"damping\.tau_D = 0\.1: unknown key .*relaxation"):
         load_case(SMALL, ["damping.model=none", "damping.tau_D=0.1"])   # not a coefficient of "none"
+
+
+def test_switching_a_model_keeps_only_the_coefficients_it_declares():
+    """--set section.model=OTHER drops the old model's coefficients the new one does not read
+    (and keeps the shared ones); a coefficient set after the switch is checked against it."""
+    c = load_case(SMALL, ["frictional.model=schaeffer", "frictional.angle_deg=30",
+                          "frictional.gamma_0=0.5", "frictional.model=coulomb"])
+    assert c.frictional.model == "coulomb" and c.frictional.angle_deg == 30.0
+    assert "gamma_0" not in c.frictional.coeffs and c.frictional.max_it == 30
+    assert load_case(SMALL, ["damping.model=none"]).damping.coeffs == {}
+    off = apply_overrides(c, {"frictional.model": "none"})
+    assert off.frictional.coeffs == {}
 
 
 BAD = [
@@ -97,13 +115,13 @@ BAD = [
     ("particles.seed=1.5", r"particles\.seed = 1\.5: must be an integer"),
     ("geometry.dim=4", r"geometry\.dim = 4: must be one of 2, 3"),
     ("obstacle.shape=sphere", r'obstacle\.shape = "sphere": must be one of cylinder, plate'),
-    ("drag.model=stokes", r'drag\.model = "stokes": must be one of wenyu_ergun, wenyu, ergun'),
-    ("packing.model=soft", r'packing\.model = "soft": must be one of implicit, explicit'),
+    ("drag.model=stokes", r'drag\.model = "stokes": must be one of ergun, wenyu, wenyu_ergun'),
+    ("packing.model=soft", r'packing\.model = "soft": must be one of explicit, implicit'),
     ("packing.eps_sub=1.2", r"packing\.eps_sub = 1\.2: must be in \[0, 1\)"),
     ("packing.eps_sub=-0.1", r"packing\.eps_sub = -0\.1: must be in \[0, 1\)"),
     ("damping.model=bgk", r'damping\.model = "bgk": must be one of none, relaxation'),
     ("projection.model=x", r'projection\.model = "x": must be one of filtered, lumped'),
-    ("outlet.model=valve", r'outlet\.model = "valve": must be one of orifice'),
+    ("outlet.model=valve", r'outlet\.model = "valve": must be one of closed, distributor, orifice'),
     ("walls.model=slip", r'walls\.model = "slip": must be one of restitution'),
     ("time.dt=7", r"time\.dt = 7\.0: must be smaller than time\.end"),
     ("time.dt=-1e-3", r"time\.dt = -0\.001: must be > 0"),
@@ -187,33 +205,31 @@ def test_invalid_eps_cp_always_rejected(eps_cp):
         apply_overrides(load_case(SMALL), {"particles.eps_cp": eps_cp})
 
 
-def test_models_declared_by_a_family_module_are_accepted(monkeypatch):
-    """A model module's <FAMILY>_MODELS registry (with class `defaults`) extends what case
-    files accept; names it does not declare are still rejected."""
-    import copy
-    import sys
-    import types
+def test_a_registered_model_is_accepted_with_its_coefficients():
+    """A model class registered in a family (one class, one decorator line) is accepted by
+    case files with the coefficients it declares; names it does not declare are rejected."""
+    from fempic.models.damping import DAMPING, NoDamping
+    from fempic.registry import Coefficient
 
-    import fempic.case as fc
-
-    class BGK:
-        defaults = {"tau": 0.01, "iterations": 3}
-
-    mod = types.ModuleType("fempic.damping")
-    mod.DAMPING_MODELS = {"bgk": BGK}
-    monkeypatch.setitem(sys.modules, "fempic.damping", mod)
-    monkeypatch.setattr(fc, "MODEL_COEFFS", copy.deepcopy(fc.MODEL_COEFFS))
-    monkeypatch.setattr(fc, "_PLUGINS_TRIED", set())
-    c = load_case(SMALL, ["damping.model=bgk", "damping.tau=0.2"])
-    assert c.damping.model == "bgk" and c.damping.coeffs == {"tau": 0.2}
-    assert load_case(SMALL, ["damping.model=bgk"]).damping.coeffs == {}  # model's own default
-    c = load_case(SMALL, ["damping.model=bgk", "damping.iterations=5", "damping.tau=1"])
-    assert c.damping.coeffs == {"iterations": 5, "tau": 1.0}   # int stays int, int -> float
-    with pytest.raises(CaseError, match=r"damping\.iterations = 2\.5: must be an integer"):
-        load_case(SMALL, ["damping.model=bgk", "damping.iterations=2.5"])
-    with pytest.raises(CaseError, match=r"damping\.tua = 0\.2: unknown key.*did you mean "
-                                        r"damping\.tau"):
-        load_case(SMALL, ["damping.model=bgk", "damping.tua=0.2"])
+    class BGK(NoDamping):
+        coefficients = (Coefficient("tau", 0.01, "s", "relaxation time", lo=0, lo_open=True),
+                        Coefficient("iterations", 3, kind="int", lo=1))
+    try:
+        DAMPING.register("bgk")(BGK)
+        c = load_case(SMALL, ["damping.model=bgk", "damping.tau=0.2"])
+        assert c.damping.model == "bgk" and c.damping.coeffs == {"tau": 0.2, "iterations": 3}
+        c = load_case(SMALL, ["damping.model=bgk", "damping.iterations=5", "damping.tau=1"])
+        assert c.damping.coeffs == {"tau": 1.0, "iterations": 5}   # int stays int, -> float
+        with pytest.raises(CaseError, match=r"damping\.iterations = 2\.5: must be an integer"):
+            load_case(SMALL, ["damping.model=bgk", "damping.iterations=2.5"])
+        with pytest.raises(CaseError, match=r"damping\.tua = 0\.2: unknown key.*did you mean "
+                                            r"damping\.tau"):
+            load_case(SMALL, ["damping.model=bgk", "damping.tua=0.2"])
+    finally:
+        DAMPING.models.pop("bgk", None)
+    with pytest.raises(CaseError, match=r'damping\.model = "bgk": must be one of none, '
+                                        r'relaxation'):
+        load_case(SMALL, ["damping.model=bgk"])
 
 
 def test_every_key_is_documented():

@@ -11,7 +11,7 @@ import pytest
 
 from fempic.case import load_case
 from fempic.cli import main
-from fempic.geometry import TAGS
+from fempic.fem.geometry import TAGS
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ROOT / "demos" / "cases" / "cylinder_small.toml"
@@ -78,14 +78,14 @@ def fake_module(monkeypatch):
 
 
 def test_run_dispatches_with_the_overridden_case(fake_module, tmp_path):
-    calls = fake_module("fempic.simulation", run_case={"steps": 1})
+    calls = fake_module("fempic.run", run_case={"steps": 1})
     assert main(["run", str(SMALL), "--set", "stress.p_s=8", "--out", str(tmp_path)]) == 0
     case, out_dir = calls["run_case"]
     assert case == load_case(SMALL, ["stress.p_s=8"]) and out_dir == tmp_path
 
 
 def test_other_commands_dispatch_with_parsed_arguments(fake_module, tmp_path):
-    calls = fake_module("fempic.diagnosis", synthesize_cmd=0, compare_cmd=None, diagnose_cmd=3)
+    calls = fake_module("fempic.study.diagnosis", synthesize_cmd=0, compare_cmd=None, diagnose_cmd=3)
     data = tmp_path / "d.csv"
     assert main(["synthesize", str(SMALL), "--effect", "eps_cp=0.62", "--effect",
                  "side_wall_friction=0.3", "--noise", "0.02", "--seed", "5", "-o",
@@ -102,16 +102,10 @@ def test_other_commands_dispatch_with_parsed_arguments(fake_module, tmp_path):
     assert args.case.walls.r_n == 0.5 and args.overrides == ["walls.r_n=0.5"]
     assert args.out == Path("results") / "cylinder_small-diagnose"
 
-    calls = fake_module("fempic.study", sweep_cmd=0, sensitivity_cmd=0)
+    calls = fake_module("fempic.study.sweep", sweep_cmd=0, sensitivity_cmd=0)
     assert main(["sweep", str(SMALL), "--param", "stress.p_s", "--values", "1,3,10"]) == 0
     assert calls["sweep_cmd"][0].values == [1, 3, 10]
     assert main(["sensitivity", str(SMALL), "--params", "particles.eps_cp,stress.p_s",
                  "--rel", "0.05"]) == 0
     args = calls["sensitivity_cmd"][0]
     assert args.params == ["particles.eps_cp", "stress.p_s"] and args.rel == 0.05
-
-
-def test_missing_implementation_is_a_clear_error(monkeypatch, capsys):
-    monkeypatch.setitem(sys.modules, "fempic.study", None)   # import fails
-    assert main(["sweep", str(SMALL), "--param", "stress.p_s", "--values", "1,2"]) == 1
-    assert "fempic.study.sweep_cmd" in capsys.readouterr().err

@@ -1,14 +1,14 @@
-"""Synthetic measurements, the comparison and the diagnosis (fempic.diagnosis, fempic.effects):
+"""Synthetic measurements, the comparison and the diagnosis (fempic.study.diagnosis, fempic.study.effects):
 the pieces on profiles with known values, and hidden effects found end to end."""
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from fempic import diagnosis
+from fempic.study import diagnosis
 
 from fempic.case import CaseError, apply_overrides, load_case
-from fempic.measured import MeasuredData
+from fempic.observe.measured import MeasuredData
 
 
 def _rows(vy_of_x, ys=(0.05, 0.085), xs=np.linspace(-0.019, 0.019, 20)):
@@ -79,7 +79,7 @@ def test_camera_view_is_eq_M1_on_profiles_known_in_closed_form():
     window's centre, so the camera reports S (a + b (x - X0)) exactly.  v = x^2: the mean over
     [x - W/2, x + W/2] is x^2 + W^2 / 12; the midpoint rule on n sub-samples gives
     x^2 + W^2 / 12 (1 - 1 / n^2), so the tolerance is W^2 / (12 n^2) (n = 41)."""
-    from fempic.effects import camera_view
+    from fempic.study.effects import camera_view
     xs = np.linspace(-0.02, 0.02, 81)
     x = np.linspace(-0.01, 0.01, 9)
     v = camera_view(xs, -0.2 + 3.0 * xs, x, scale=0.9, offset=0.002, window=0.004)
@@ -97,7 +97,7 @@ def test_camera_view_is_eq_M1_on_profiles_known_in_closed_form():
 
 
 def test_measurement_effects_are_range_checked_and_leave_the_case_alone():
-    from fempic.effects import split_effects
+    from fempic.study.effects import split_effects
     case = load_case("demos/cases/cylinder_small.toml")
     assert diagnosis.apply_effects(case, {"piv_scale": 0.9}) == case
     solver, camera = split_effects({"piv_scale": 0.9, "p_s": 8})
@@ -184,14 +184,14 @@ HIDDEN = {"none": {}, "p_s=10": {"p_s": 10.0},
 
 @pytest.fixture(scope="module")
 def hidden(tmp_path_factory):
-    from fempic import study
-    from fempic.effects import split_effects
+    from fempic.study import runner
+    from fempic.study.effects import split_effects
     out = tmp_path_factory.mktemp("diag")
     case = load_case("demos/cases/cylinder_small.toml", TINY_DIAG)
     truth = apply_overrides(case, {"particles.seed": 7})
     jobs = [(diagnosis.apply_effects(truth, eff), out / "truth" / name)
             for name, eff in HIDDEN.items()]
-    runs = study.run_many(jobs, log=lambda s: None)
+    runs = runner.run_many(jobs, log=lambda s: None)
     data = {}
     for (name, eff), r in zip(HIDDEN.items(), runs):
         rows = diagnosis.profile_rows(Path(r["run_dir"]))
@@ -202,9 +202,9 @@ def hidden(tmp_path_factory):
 
 
 def _diagnose(hidden, name):
-    from fempic import study
+    from fempic.study import runner
     case, data, out = hidden
-    return diagnosis.diagnose(case, data[name], out / name, run=study.runner(reuse=True),
+    return diagnosis.diagnose(case, data[name], out / name, run=runner.runner(reuse=True),
                               refine=2, max_runs=2, runs_dir=out / "runs", log=lambda s: None)
 
 
@@ -305,7 +305,7 @@ def test_candidates_follow_the_case():
     assert diagnosis.solver_candidates(slid)["obstacle_friction"] == 0.2
     # on a case that has an extension on, its effect is a strength: probed at 1.4 x, and its
     # off value switches it off (not "leaves it as it is")
-    from fempic.effects import EFFECTS
+    from fempic.study.effects import EFFECTS
     assert EFFECTS["frictional_stress"].probe(30.0) == pytest.approx(42.0)
     assert EFFECTS["obstacle_friction"].probe(1.0) == pytest.approx(0.6)
     assert EFFECTS["side_wall_friction"].probe(0.0) == pytest.approx(0.2)

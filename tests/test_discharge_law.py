@@ -32,7 +32,7 @@ from pathlib import Path
 import pytest
 
 from fempic.case import apply_overrides, load_case
-from fempic.study import run_many
+from fempic.study.runner import run_many
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ROOT / "demos" / "cases" / "cylinder_small.toml"
@@ -73,7 +73,7 @@ def test_frictionless_bed_drains_like_a_liquid(discharge):
 
 
 def test_side_wall_friction_makes_the_discharge_granular(discharge):
-    """With Coulomb friction on the front and back walls (walls.mu_w, fempic.friction) the
+    """With Coulomb friction on the front and back walls (walls.mu_w, fempic.models.wall_friction) the
     wall carries the weight (Janssen): the vertical stress saturates over the Janssen length
     lambda = D / (2 mu_w K) = 25 mm (D = 15 mm, K = 1), and the discharge no longer grows with
     the fill height.  Janssen's sigma = sigma_inf (1 - exp(-H / lambda)) as the head of

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from fempic.drag import (DRAG_MODELS, drag_update, drag_update_exact, make_drag,
-                         minimum_fluidisation_velocity, reynolds, terminal_velocity)
+from fempic.models.drag import (DRAG, drag_update, drag_update_exact,
+                                minimum_fluidisation_velocity, reynolds, terminal_velocity)
 
 # the paper's materials: glass beads in air
 D50, RHO_P, RHO_G, MU_G, EPS_CP, G = 106.7e-6, 2474.0, 1.2, 1.8e-5, 0.60, 9.81
@@ -45,7 +45,7 @@ def slip_for(Re):
 @pytest.mark.parametrize("Re", [0.2, 0.5, 4.3, 50.0, 999.0, 1000.0, 3000.0])
 @pytest.mark.parametrize("eps_g", [1.0, 0.8, 0.45])
 def test_wenyu_branches_match_cd_form(Re, eps_g):
-    wy = make_drag("wenyu")
+    wy = DRAG.create("wenyu")
     u = slip_for(Re)
     assert reynolds(u, D50, RHO_G, MU_G) == pytest.approx(Re, rel=1e-12)
     # the module evaluates 18 mu/(rho_p d^2) f(Re) eps_g^-2.65; the reference goes through C_d:
@@ -55,7 +55,7 @@ def test_wenyu_branches_match_cd_form(Re, eps_g):
 
 
 def test_wenyu_vectorised_and_finite_at_zero_slip():
-    wy = make_drag("wenyu")
+    wy = DRAG.create("wenyu")
     eps_g = np.array([1.0, 0.8, 0.6, 0.45])
     u = np.array([slip_for(0.2), slip_for(20.0), slip_for(2000.0), 0.0])
     D = wy(eps_g, u, D50, RHO_G, MU_G, RHO_P, EPS_CP)
@@ -68,14 +68,14 @@ def test_wenyu_vectorised_and_finite_at_zero_slip():
 
 @pytest.mark.parametrize("eps_g,Re", [(0.41, 0.05), (0.45, 3.0), (0.5, 200.0)])
 def test_ergun_matches_eq7(eps_g, Re):
-    er = make_drag("ergun")
+    er = DRAG.create("ergun")
     u = slip_for(Re)
     assert float(er(eps_g, u, D50, RHO_G, MU_G, RHO_P, EPS_CP)) == pytest.approx(
         d_ergun_ref(eps_g, u), rel=1e-12)
 
 
 def test_ergun_finite_at_zero_slip():
-    er = make_drag("ergun")
+    er = DRAG.create("ergun")
     D0 = float(er(0.41, 0.0, D50, RHO_G, MU_G, RHO_P, EPS_CP))
     # limit of eq. (7) as |u| -> 0: only the viscous 180 eps_p mu / (eps_g rho_p d^2) remains
     assert D0 == pytest.approx(180 * 0.59 * MU_G / (0.41 * RHO_P * D50 ** 2), rel=1e-12)
@@ -83,7 +83,7 @@ def test_ergun_finite_at_zero_slip():
 
 
 def test_blend_branches_and_continuity():
-    we = make_drag("wenyu_ergun")
+    we = DRAG.create("wenyu_ergun")
     u = slip_for(3.0)
     args = (u, D50, RHO_G, MU_G, RHO_P, EPS_CP)
     lo, hi = 0.75 * EPS_CP, 0.85 * EPS_CP
@@ -171,18 +171,18 @@ def test_drag_update_backward_euler_and_exact():
         np.testing.assert_allclose(v, v_g + a / 1e8, atol=1e-4 * np.abs(v_p - v_g).max())
 
 
-def test_make_drag_errors_name_key_value_and_allowed():
+def test_drag_errors_name_key_value_and_allowed():
     with pytest.raises(ValueError) as err:
-        make_drag("schiller")
+        DRAG.create("schiller")
     msg = str(err.value)
     assert "drag.model" in msg and "schiller" in msg
-    for name in DRAG_MODELS:
+    for name in DRAG.models:
         assert name in msg
     with pytest.raises(ValueError, match=r"drag\.c0 .*allowed: .*a, b"):
-        make_drag("ergun", c0=1.0)
+        DRAG.create("ergun", c0=1.0)
     with pytest.raises(ValueError, match="drag.low"):
-        make_drag("wenyu_ergun", low=0.9, high=0.8)
+        DRAG.create("wenyu_ergun", low=0.9, high=0.8)
     # coefficients reach the model: Ergun's 150 instead of 180 scales the viscous term
-    er150 = make_drag({"model": "ergun", "a": 150.0})
+    er150 = DRAG.create({"model": "ergun", "a": 150.0})
     assert float(er150(0.4, 0.0, D50, RHO_G, MU_G, RHO_P, EPS_CP)) == pytest.approx(
-        150 / 180 * float(make_drag("ergun")(0.4, 0.0, D50, RHO_G, MU_G, RHO_P, EPS_CP)))
+        150 / 180 * float(DRAG.create("ergun")(0.4, 0.0, D50, RHO_G, MU_G, RHO_P, EPS_CP)))

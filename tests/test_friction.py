@@ -1,4 +1,4 @@
-"""Side-wall friction (fempic.friction, walls.mu_w): Coulomb friction against the front and back
+"""Side-wall friction (fempic.models.wall_friction, walls.mu_w): Coulomb friction against the front and back
 walls of the quasi-2D gap.
 
 References:
@@ -11,7 +11,7 @@ References:
    tau_inf = rho_p eps_p g' D / (2 mu_w K) and lambda = D / (2 mu_w K).  A bed that settles
    from a suspension slides down the walls while it forms, so the friction is mobilised
    upwards everywhere, as Janssen assumes.  The granular pressure of the settled bed (phi,
-   fempic.stress) is compared with the balance integrated on the bed's own measured eps_p
+   fempic.models.stress) is compared with the balance integrated on the bed's own measured eps_p
    profile.
 """
 import math
@@ -22,7 +22,7 @@ from hypothesis import given, settings, strategies as st
 from mpi4py import MPI
 
 from fempic.case import CaseError, load_case
-from fempic.friction import SideWallFriction, janssen_stress
+from fempic.models.wall_friction import SideWallFriction, janssen_stress
 from fempic.simulation import G, Simulation
 
 

@@ -1,4 +1,4 @@
-"""The frictional (Coulomb) shear stress extension, fempic.frictional: the regularised
+"""The frictional (Coulomb) shear stress extension, fempic.models.frictional: the regularised
 Schaeffer model (eqs S1, S2) and its rate-independent limit solved exactly (coulomb, C1, C2).
 
 References: (1) momentum: without rough boundaries the friction only moves momentum between
@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from fempic import compat
+from fempic.fem import compat
 from fempic.case import CaseError, load_case
-from fempic.frictional import CoulombPlastic, SchaefferFriction
-from fempic.geometry import TAGS, create_domain
-from fempic.locate import CellGeometry
-from fempic.projection import Projector
+from fempic.models.frictional import CoulombPlastic, SchaefferFriction
+from fempic.fem.geometry import TAGS, create_domain
+from fempic.fem.locate import CellGeometry
+from fempic.fem.projection import Projector
 from fempic.simulation import Simulation
 
 W, H = 0.02, 0.05

@@ -7,8 +7,8 @@ from point values.  References: /work/shared/reference/paper.md (high-precision 
 import numpy as np
 import pytest
 
-from _dfg_mesh import (C_D_REF, C_L_REF, CYLINDER, DP_REF, INLET, MU, OUTLET, RHO, WALLS,
-                       dfg_mesh, dfg_numbers, inflow)
+from _dfg_mesh import (C_D_REF, C_L_REF, CYLINDER, DP_REF, INLET, MU, OUTLET, RHO, WALLS, dfg_mesh,
+                       dfg_numbers, inflow)
 from fempic.gas import GasSolver
 
 

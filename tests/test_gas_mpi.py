@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _dfg_mesh import CYLINDER, INLET, MU, OUTLET, RHO, WALLS, dfg_mesh, dfg_numbers, inflow  # noqa: E402
+from _dfg_mesh import (CYLINDER, INLET, MU, OUTLET, RHO, WALLS, dfg_mesh, dfg_numbers,
+                       inflow)  # noqa: E402
 
 RTOL = 1e-10
 ROOT = Path(__file__).resolve().parents[1]

@@ -14,9 +14,9 @@ import ufl
 from mpi4py import MPI
 
 import dolfinx
-from fempic.case import CaseError, case_from_dict, case_to_dict, load_case
-from fempic.geometry import (GEO_FILE, TAGS, check_geometry, create_domain, fluid_area,
-                             gmsh_parameters, obstacle_area, obstacle_perimeter, write_msh)
+from fempic.case import CaseError, case_from_dict, case_to_dict, check_geometry, load_case
+from fempic.fem.geometry import (GEO_FILE, TAGS, create_domain, fluid_area, gmsh_parameters,
+                                 obstacle_area, obstacle_perimeter, write_msh)
 
 ROOT = Path(__file__).resolve().parents[1]
 CASE1 = ROOT / "demos" / "cases" / "cylinder.toml"
@@ -203,7 +203,7 @@ def test_create_domain_under_mpi(tmp_path):
         pytest.skip("mpirun not installed")
     script = (
         "import ufl, dolfinx; from mpi4py import MPI\n"
-        "from fempic.case import load_case; from fempic.geometry import create_domain, TAGS\n"
+        "from fempic.case import load_case; from fempic.fem.geometry import create_domain, TAGS\n"
         f"c = load_case({str(SMALL)!r}, ['obstacle.shape=cube'])\n"
         "d = create_domain(c)\n"
         "ds = ufl.Measure('ds', domain=d.mesh, subdomain_data=d.facet_tags)\n"

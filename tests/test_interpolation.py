@@ -11,9 +11,9 @@ from mpi4py import MPI
 import dolfinx.fem as fem
 
 from _mpi_migration import cube, hole_mesh, square
-from fempic import compat
-from fempic.interpolation import Interpolator
-from fempic.locate import CellGeometry, Locator
+from fempic.fem import compat
+from fempic.fem.interpolation import Interpolator
+from fempic.fem.locate import CellGeometry, Locator
 
 COMM = MPI.COMM_SELF
 TOL = 1e-12

@@ -8,7 +8,7 @@ import dolfinx.fem as fem
 import dolfinx.mesh as dmesh
 
 from _mpi_migration import CENTRE, INLET, OBSTACLE, OUTLET, RADIUS, WALLS, cube, hole_mesh, square
-from fempic.locate import ARRIVED, HIT, CellGeometry, Locator
+from fempic.fem.locate import ARRIVED, HIT, CellGeometry, Locator
 
 COMM = MPI.COMM_SELF
 

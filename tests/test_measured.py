@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from fempic.measured import (MeasuredDataError, load_measured, pivlab_to_measured, read_measured,
-                             read_pivlab, write_profiles_csv)
-from fempic.observables import ProfileSampler
+from fempic.observe.measured import (MeasuredDataError, load_measured, pivlab_to_measured,
+                                     read_measured, read_pivlab, write_profiles_csv)
+from fempic.observe.observables import ProfileSampler
 
 W = 0.16
 X0, Y0 = -0.08, 0.30               # rig position of the image's top-left corner / file origin

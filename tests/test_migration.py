@@ -11,9 +11,9 @@ import pytest
 from mpi4py import MPI
 
 from _mpi_migration import hole_mesh, random_owned_parcels
-from fempic.locate import CellGeometry, Locator
-from fempic.migration import migrate, migration_flags
-from fempic.parcels import Parcels
+from fempic.fem.locate import CellGeometry, Locator
+from fempic.particles.migration import migrate, migration_flags
+from fempic.particles.parcels import Parcels
 
 ROOT = Path(__file__).resolve().parents[1]
 

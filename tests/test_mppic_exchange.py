@@ -10,7 +10,7 @@ in 2D), beta = sum m_p D_p phi_i / V_i and f_p = sum m_p D_p v*_p phi_i / V_i; t
 
 - For a UNIFORM gas velocity v_g the two are equal and opposite to round-off: the lumped P1
   deposit conserves int q dx = sum_p Q_p / depth exactly (sum_i phi_i = 1), and the conservative
-  filter keeps the integral (fempic.projection).  Tolerance 1e-12 relative to sum |m D v|.
+  filter keeps the integral (fempic.fem.projection).  Tolerance 1e-12 relative to sum |m D v|.
 - For a NON-UNIFORM gas field they differ by the P2 -> parcel -> P1 interpolation: the parcels
   see v_g(x_p), the gas the weight sum_i phi_i(x_p) (int phi_i v_g dx / int phi_i dx), a
   lumped L2 projection of v_g onto P1 evaluated at x_p.  Per parcel that is O(h) on an

@@ -50,8 +50,8 @@ from dolfinx import fem
 from mpi4py import MPI
 
 from fempic.case import load_case
-from fempic.drag import minimum_fluidisation_velocity
-from fempic.geometry import TAGS
+from fempic.models.drag import minimum_fluidisation_velocity
+from fempic.fem.geometry import TAGS
 from fempic.simulation import Simulation
 
 W_, HF, HO, EPS0 = 0.02, 0.0025, 0.0025, 0.56

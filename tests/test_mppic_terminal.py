@@ -3,7 +3,7 @@
 One 106.7 um glass bead (particles.per_parcel = 1, so its drag on the gas is ~1e-10 of the gas
 inertia and the air stays still) is released at rest in still air in a closed, tall box
 (outlet.model = closed).  Its velocity must relax to the terminal velocity of the drag law,
-eqs (5)-(6) at eps_g = 1, solved independently by fempic.drag.terminal_velocity:
+eqs (5)-(6) at eps_g = 1, solved independently by fempic.models.drag.terminal_velocity:
 
     D(eps_g = 1, v_t) v_t = g (1 - rho_g / rho_p),
 
@@ -18,7 +18,7 @@ import pytest
 from mpi4py import MPI
 
 from fempic.case import load_case
-from fempic.drag import terminal_velocity
+from fempic.models.drag import terminal_velocity
 from fempic.simulation import Simulation
 
 H = 0.25      # m: the bead falls ~0.21 m in 0.4 s

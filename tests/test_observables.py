@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy import integrate, stats
 
-from fempic.observables import (FieldSampler, MassFluxMeter, ProfileSampler, S_m, S_v, delta,
-                                detect_quasi_steady, k_ratio, select_line, zones)
+from fempic.observe.observables import (FieldSampler, MassFluxMeter, ProfileSampler, S_m, S_v,
+                                        delta, detect_quasi_steady, k_ratio, select_line, zones)
 
 W, DEPTH, BW = 0.04, 0.015, 0.002
 
@@ -224,8 +224,8 @@ def png_size(path):
 
 
 def test_plots_write_pngs_of_the_figure_size(tmp_path):
-    from fempic import plots
-    from fempic.measured import MeasuredData
+    from fempic.observe import plots
+    from fempic.observe.measured import MeasuredData
     x = np.linspace(-0.019, 0.019, 20)
     rows = [dict(y=y, x=float(xi), vy=float(vy_exact(xi))) for y in (0.05, 0.085) for xi in x]
     md = MeasuredData({}, dict(y=np.full(20, 0.05), x=x, vy=vy_exact(x), vy_err=np.full(20, 0.003)))

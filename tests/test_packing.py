@@ -2,7 +2,7 @@
 
 No parcels: the volume fraction is set node by node (a lumped P1 deposit), and "applying" the
 correction is emulated by eps^{n+1} = eps(phi), which is what particle continuity gives for the
-correction velocity the solver assumes (see fempic.stress.ImplicitPacking).
+correction velocity the solver assumes (see fempic.models.stress.ImplicitPacking).
 
 Independent references used:
 - hydrostatics: a packed bed at rest carries its own weight, so the stress at the bottom is
@@ -17,10 +17,11 @@ from dolfinx import fem
 from dolfinx import mesh as dmesh
 from mpi4py import MPI
 
-from fempic import compat
-from fempic.drag import make_drag
-from fempic.stress import (ExplicitPacking, HarrisCrighton, ImplicitPacking,
-                           correction_velocity, make_packing, packing_coefficient)
+from fempic.fem import compat
+from fempic.models.drag import DRAG
+from fempic.models.packing import (PACKING, ExplicitPacking, ImplicitPacking, correction_velocity,
+                                   packing_coefficient)
+from fempic.models.stress import HarrisCrighton
 
 RHO_P, RHO_G, MU_G, D50 = 2474.0, 1.2, 1.8e-5, 106.7e-6
 EPS_CP, G, DT = 0.60, 9.81, 5e-4
@@ -91,7 +92,7 @@ def max_cell_displacement(phi, eps_star, D):
 
 def bed_drag():
     """WenYu-Ergun coefficient of a packed bed at rest in still gas (the Ergun branch)."""
-    return float(make_drag("wenyu_ergun")(1 - 0.599, 0.0, D50, RHO_G, MU_G, RHO_P, EPS_CP))
+    return float(DRAG.create("wenyu_ergun")(1 - 0.599, 0.0, D50, RHO_G, MU_G, RHO_P, EPS_CP))
 
 
 # ------------------------------------------------------------------------------------------
@@ -184,8 +185,8 @@ def test_iterative_solver_options_give_the_same_phi(hc):
     c = packing_coefficient(DT, RHO_P, bed_drag())
     lu = ImplicitPacking(hc, V, rho_p=RHO_P)
     phi_lu = owned(lu.solve(eps_star, DT, c))
-    cg = make_packing({"model": "implicit"}, hc, V, rho_p=RHO_P,
-                      petsc_options={"ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": 1e-13})
+    cg = PACKING.create({"model": "implicit"}, stress=hc, V=V, rho_p=RHO_P,
+                        petsc_options={"ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": 1e-13})
     phi_cg = owned(cg.solve(eps_star, DT, c))
     assert lu.converged and cg.converged
     # both stop at the same nodal residual (1e-10 of eps); phi then agrees to about
@@ -343,7 +344,7 @@ def test_bed_over_an_open_bottom_keeps_falling(hc):
 
 
 def test_sub_filter_excess_is_what_the_packing_pushes_apart(hc):
-    """packing.eps_sub (fempic.stress sub_filter_target, eq. SF of docs/models.md).
+    """packing.eps_sub (fempic.models.stress sub_filter_target, eq. SF of docs/models.md).
 
     A clump the filter hides: the filtered deposit is a uniform 0.58 (below eps_cp), the
     unfiltered one holds 1.6 at one node (more solid than space).  On the filtered field alone
@@ -365,7 +366,7 @@ def test_sub_filter_excess_is_what_the_packing_pushes_apart(hc):
     assert off.sub_filter_target(filt, raw) is filt                  # eps_sub = 0: off
     phi0 = off.solve(filt, DT, packing_coefficient(DT, RHO_P, 172.0))
     assert np.ptp(owned(phi0)) <= 1e-9 * owned(phi0).max()           # uniform: no push
-    on = make_packing("implicit", hc, V, rho_p=RHO_P, eps_sub=0.8)
+    on = PACKING.create("implicit", stress=hc, V=V, rho_p=RHO_P, eps_sub=0.8)
     target = on.sub_filter_target(filt, raw)
     expect = np.full(n, 0.58)
     expect[i] += 1.6 - 0.8
@@ -380,4 +381,4 @@ def test_sub_filter_excess_is_what_the_packing_pushes_apart(hc):
     others = np.arange(n) != i
     assert np.sum(m[others] * (e_new[others] - 0.58)) == pytest.approx(moved, rel=1e-8)
     with pytest.raises(ValueError, match="packing.eps_sub"):
-        make_packing("implicit", hc, V, rho_p=RHO_P, eps_sub=1.5)
+        PACKING.create("implicit", stress=hc, V=V, rho_p=RHO_P, eps_sub=1.5)

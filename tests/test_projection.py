@@ -11,10 +11,10 @@ from mpi4py import MPI
 import dolfinx.fem as fem
 
 from _mpi_migration import cube, hole_mesh, random_owned_parcels, square
-from fempic import compat
-from fempic.locate import CellGeometry, Locator
-from fempic.parcels import Parcels
-from fempic.projection import Projector
+from fempic.fem import compat
+from fempic.fem.locate import CellGeometry, Locator
+from fempic.particles.parcels import Parcels
+from fempic.fem.projection import Projector
 
 COMM = MPI.COMM_SELF
 DEPTH = 0.015

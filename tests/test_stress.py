@@ -2,8 +2,9 @@
 import numpy as np
 import pytest
 
-from fempic.stress import (PACKING_MODELS, STRESS_MODELS, HarrisCrighton, correction_velocity,
-                           make_packing, make_stress, packing_coefficient)
+from fempic.models.packing import correction_velocity, packing_coefficient
+from fempic.models.stress import STRESS, HarrisCrighton
+from fempic.registry import family
 
 P_S, BETA, ZETA, EPS_CP = 100.0, 3.0, 1e-7, 0.60      # Table 3
 
@@ -84,22 +85,24 @@ def test_wave_speed_table(hc):
 
 
 def test_registry_and_errors():
-    assert set(STRESS_MODELS) == {"harris_crighton"}
-    assert set(PACKING_MODELS) == {"implicit", "explicit"}
-    st = make_stress("harris_crighton", EPS_CP, p_s=P_S, beta=BETA, zeta=ZETA)
+    assert set(STRESS.models) == {"harris_crighton"}
+    assert set(family("packing").models) == {"implicit", "explicit"}
+    st = STRESS.create("harris_crighton", eps_cp=EPS_CP, p_s=P_S, beta=BETA, zeta=ZETA)
     assert float(st.tau(0.5)) == pytest.approx(125.0)
-    st2 = make_stress({"model": "harris_crighton", "p_s": 8, "beta": 3, "zeta": 1e-7}, 0.62)
+    st2 = STRESS.create({"model": "harris_crighton", "p_s": 8, "beta": 3, "zeta": 1e-7},
+                        eps_cp=0.62)
     assert st2.eps_cp == 0.62 and st2.p_s == 8.0
-    with pytest.raises(ValueError, match=r"stress\.model = 'mohr'.*harris_crighton"):
-        make_stress("mohr", EPS_CP, p_s=1, beta=3, zeta=1e-7)
+    assert STRESS.create("harris_crighton", eps_cp=EPS_CP).p_s == 100.0   # Table 3 default
+    with pytest.raises(ValueError, match=r'stress\.model = "mohr".*harris_crighton'):
+        STRESS.create("mohr", eps_cp=EPS_CP, p_s=1, beta=3, zeta=1e-7)
     with pytest.raises(ValueError, match=r"stress\.p_s = -1"):
         HarrisCrighton(-1, BETA, ZETA, EPS_CP)
     with pytest.raises(ValueError, match=r"stress\.gamma"):
-        make_stress("harris_crighton", EPS_CP, p_s=1, beta=3, zeta=1e-7, gamma=2)
+        STRESS.create("harris_crighton", eps_cp=EPS_CP, p_s=1, beta=3, zeta=1e-7, gamma=2)
     with pytest.raises(ValueError, match=r"particles\.eps_cp = 1\.2"):
         HarrisCrighton(P_S, BETA, ZETA, 1.2)
-    with pytest.raises(ValueError, match=r"packing\.model = 'semi'.*explicit, implicit"):
-        make_packing("semi", st, None)
+    with pytest.raises(ValueError, match=r'packing\.model = "semi".*explicit, implicit'):
+        family("packing").create("semi", stress=st, V=None)
 
 
 def test_correction_velocity_formula():
@@ -118,10 +121,10 @@ def test_correction_velocity_formula():
 
 
 # ------------------------------------------------------------------------------------------
-# Collision damping (eq. 3's right-hand side), fempic.damping: the other particle-particle
+# Collision damping (eq. 3's right-hand side), fempic.models.damping: the other particle-particle
 # collision sub-model, tested here beside the stress.
 
-from fempic.damping import DAMPING_MODELS, NoDamping, Relaxation, make_damping  # noqa: E402
+from fempic.models.damping import DAMPING, NoDamping, Relaxation  # noqa: E402
 
 
 def _parcel_group(n=200, seed=5):
@@ -135,7 +138,7 @@ def _parcel_group(n=200, seed=5):
 def test_relaxation_conserves_momentum_and_decays_spread_exactly():
     mass, v, v_bar = _parcel_group()
     tau_D, dt = 0.01, 5e-4
-    damp = make_damping("relaxation", tau_D=tau_D)
+    damp = DAMPING.create("relaxation", tau_D=tau_D)
     v_new = damp.apply(v, v_bar, dt)
     # momentum of the group is conserved (v_bar is their mass-weighted mean)
     np.testing.assert_allclose((mass[:, None] * v_new).sum(axis=0),
@@ -172,17 +175,17 @@ def test_collision_time_estimate():
 
 
 def test_damping_registry_and_errors():
-    assert set(DAMPING_MODELS) == {"none", "relaxation"}
+    assert set(DAMPING.models) == {"none", "relaxation"}
     mass, v, v_bar = _parcel_group(10)
-    none = make_damping("none")
+    none = DAMPING.create("none")
     assert isinstance(none, NoDamping) and not none.active
     np.testing.assert_array_equal(none.apply(v, v_bar, 5e-4), v)
-    with pytest.raises(ValueError, match=r"damping\.model = 'viscous'.*none, relaxation"):
-        make_damping("viscous")
+    with pytest.raises(ValueError, match=r'damping\.model = "viscous".*none, relaxation'):
+        DAMPING.create("viscous")
     with pytest.raises(ValueError, match=r"damping\.tau_D = -1"):
-        make_damping("relaxation", tau_D=-1)
+        DAMPING.create("relaxation", tau_D=-1)
     with pytest.raises(ValueError, match=r"damping\.tau_x"):
-        make_damping("relaxation", tau_x=1.0)
+        DAMPING.create("relaxation", tau_x=1.0)
     with pytest.raises(ValueError, match="particles.eps_cp and particles.diameter"):
-        make_damping("relaxation")
-    assert make_damping({"model": "relaxation", "tau_D": 0.02}).tau_D == 0.02
+        DAMPING.create("relaxation")
+    assert DAMPING.create({"model": "relaxation", "tau_D": 0.02}).tau_D == 0.02

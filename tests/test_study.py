@@ -1,4 +1,5 @@
-"""Parameter studies (fempic.study): sweep and sensitivity end to end, the noise flagging, the
+"""Parameter studies (fempic.study.sweep, .runner, .calibration): sweep and sensitivity end to
+end, the noise flagging,
 root-finder, and the paper's physics on the fast case (zones; m_dot rising with eps_cp)."""
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fempic import study
+from fempic.study import calibration, runner, sweep
 from fempic.case import apply_overrides, load_case
 from fempic.cli import main
 
@@ -29,14 +30,14 @@ def _run(m_dot, vy):
 def test_noise_floor_and_flags_on_synthetic_numbers():
     v = np.array([-0.2, -0.3, -0.25, -0.3, -0.2])
     base, reseed = _run(100.0, v), _run(101.0, v * (1 + np.array([.01, -.01, .01, -.01, .01])))
-    noise = study.noise_floor(base, reseed, 0.05)
+    noise = sweep.noise_floor(base, reseed, 0.05)
     # by hand: every bin deviates by 1 %, so Delta = 0.01 and S_v_noise = 0.01 / 0.05 = 0.2;
     # |S_m_noise| = (101 - 100) / 100 / 0.05 = 0.2
     assert noise["S_v_noise"] == pytest.approx(0.2, rel=1e-12)
     assert noise["S_m_noise"] == pytest.approx(0.2, rel=1e-12)
     # a parameter whose +-5 % runs change the profile by 3 % / 0.5 % and m_dot by +4 % / -0.5 %
     runs = {+0.05: _run(104.0, v * 1.03), -0.05: _run(99.5, v * 0.995)}
-    e = study.sensitivity_entry("stress.p_s", 100.0, base, runs, noise)
+    e = sweep.sensitivity_entry("stress.p_s", 100.0, base, runs, noise)
     assert e["sides"]["+0.05"]["S_v"] == pytest.approx(0.6, rel=1e-12)
     assert e["sides"]["-0.05"]["S_v"] == pytest.approx(0.1, rel=1e-12)
     assert e["S_v"] == pytest.approx(0.35, rel=1e-12)
@@ -46,15 +47,15 @@ def test_noise_floor_and_flags_on_synthetic_numbers():
     assert not e["S_v_below_noise"] and not e["S_m_below_noise"]
     # the same sensitivities against a larger noise floor are flagged
     big = dict(noise, S_v_noise=0.5, S_m_noise=0.5)
-    e2 = study.sensitivity_entry("stress.p_s", 100.0, base, runs, big)
+    e2 = sweep.sensitivity_entry("stress.p_s", 100.0, base, runs, big)
     assert e2["S_v_below_noise"] and e2["S_m_below_noise"]
-    assert study.flag_below_noise(0.3, 0.3) and not study.flag_below_noise(-0.31, 0.3)
-    assert study.flag_below_noise(float("nan"), 0.1)          # unresolved counts as noise
+    assert sweep.flag_below_noise(0.3, 0.3) and not sweep.flag_below_noise(-0.31, 0.3)
+    assert sweep.flag_below_noise(float("nan"), 0.1)          # unresolved counts as noise
 
 
 def test_sensitivity_skips_a_side_outside_the_allowed_range(tmp_path):
     case = load_case(SMALL)
-    jobs, skipped = study.sensitivity_cases(case, ["walls.r_t", "walls.r_n"], 0.05, tmp_path)
+    jobs, skipped = sweep.sensitivity_cases(case, ["walls.r_t", "walls.r_n"], 0.05, tmp_path)
     # r_t = 0.99 * 1.05 > 1 is not a retention coefficient: only its -5 % side runs
     assert [(n, sq) for n, sq, _, _ in jobs] == [("base", 0), ("reseed", 0), ("walls.r_t", -0.05),
                                                 ("walls.r_n", 0.05), ("walls.r_n", -0.05)]
@@ -69,16 +70,16 @@ def test_secant_log_finds_a_root_within_bounded_evaluations():
     def f(p):                       # increasing in p, root at p = 20, like m_dot(p_s) - target
         calls.append(p)
         return 0.3 * math.log(p / 20.0)
-    r = study.secant_log(f, 8.0, None, 0.02, 6, 0.1, 1000.0)
+    r = calibration.secant_log(f, 8.0, None, 0.02, 6, 0.1, 1000.0)
     assert r["converged"] and abs(f(r["x"])) <= 0.02 and len(r["evals"]) <= 6
     assert r["evals"][1][0] == pytest.approx(24.0)   # f(8) < 0: the second point is 3x above
-    flat = study.secant_log(lambda p: 0.5, 8.0, None, 0.02, 4, 0.1, 1000.0)
+    flat = calibration.secant_log(lambda p: 0.5, 8.0, None, 0.02, 4, 0.1, 1000.0)
     assert not flat["converged"] and len(flat["evals"]) == 4
 
 
 def test_workers():
-    assert study.workers_for(5, comm_size=2) == 1
-    assert 1 <= study.workers_for(5) <= 5 and study.workers_for(1) == 1
+    assert runner.workers_for(5, comm_size=2) == 1
+    assert 1 <= runner.workers_for(5) <= 5 and runner.workers_for(1) == 1
 
 
 # ---------------------------------------------------------------- end to end on a tiny case
@@ -129,7 +130,7 @@ def test_sensitivity_end_to_end(tmp_path):
 # tau_p(0.55) falls from 333 to 185 Pa between the two and drives the discharge itself.
 
 PHYS_END, PHYS_WINDOW = 0.4, 0.15
-EPS_SUB = 0.8          # packing.eps_sub of the Coulomb run (fempic.stress.sub_filter_target)
+EPS_SUB = 0.8          # packing.eps_sub of the Coulomb run (fempic.models.stress.sub_filter_target)
 
 
 @pytest.fixture(scope="module")
@@ -139,12 +140,12 @@ def eps_cp_pair(tmp_path_factory):
     jobs = [(apply_overrides(case, {"particles.eps_cp": e, "particles.eps_feed": e - 0.05,
                                     "particles.eps_init": e - 0.05}), out / f"eps_cp={e}")
             for e in (0.60, 0.64)]
-    # the same standard run with the rate-independent frictional stress (fempic.frictional),
+    # the same standard run with the rate-independent frictional stress (fempic.models.frictional),
     # with the packing's sub-filter excess on (as the extension is meant to run), and without
     coulomb = apply_overrides(jobs[0][0], {"frictional.model": "coulomb"})
     jobs.append((apply_overrides(coulomb, {"packing.eps_sub": EPS_SUB}), out / "coulomb"))
     jobs.append((coulomb, out / "coulomb_filtered_only"))
-    rows = study.run_many(jobs, log=lambda s: None)
+    rows = runner.run_many(jobs, log=lambda s: None)
     names = (0.60, 0.64, "coulomb", "coulomb_filtered_only")
     return {e: (r, _summary(r["run_dir"])) for e, r in zip(names, rows)}
 

@@ -4,9 +4,9 @@ import pytest
 from mpi4py import MPI
 
 from _mpi_migration import CENTRE, INLET, OBSTACLE, OUTLET, RADIUS, WALLS, cube, hole_mesh, square
-from fempic.locate import CellGeometry, Locator
-from fempic.parcels import Parcels
-from fempic.walls import WALL_MODELS, RestitutionWalls, reflect
+from fempic.fem.locate import CellGeometry, Locator
+from fempic.particles.parcels import Parcels
+from fempic.particles.walls import WALLS as WALL_FAMILY, RestitutionWalls, reflect
 
 COMM = MPI.COMM_SELF
 R_N, R_T = 0.90, 0.99          # paper Table 3
@@ -166,7 +166,7 @@ def test_reflect_formula():
 
 
 def test_registry_and_validation():
-    assert WALL_MODELS["restitution"] is RestitutionWalls
+    assert WALL_FAMILY.models == {"restitution": RestitutionWalls}
     with pytest.raises(ValueError, match="walls.r_n"):
         RestitutionWalls(r_n=1.5)
     with pytest.raises(ValueError, match="overlap"):

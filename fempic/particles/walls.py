@@ -14,7 +14,7 @@ Exterior facets tagged with an `exit_tags` tag (inlet 2, outlet 3) let parcels o
 flagged `exited` with the tag and left at the exit point (the caller removes and counts them).
 Any other exterior facet (wall_tags, untagged) reflects.  A segment that ends in a ghost cell,
 or leaves this rank's cells through a facet shared with another rank, is flagged for migration
-(`fempic.migration.migrate` moves it and lets the receiving rank finish its path).  A parcel
+(`fempic.particles.migration.migrate` moves it and lets the receiving rank finish its path).  A parcel
 still unresolved after `max_rounds` rounds (or lost by the tracker) is put back at its last
 known inside position with its normal velocity reversed (v_n -> -v_n for its last wall, v -> -v
 if it hit none): counted in `reverted`, it must be rare.  No parcel ends outside the domain.
@@ -25,7 +25,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fempic.locate import ARRIVED, HIT, LOST, PARTITION
+from fempic.fem.locate import ARRIVED, HIT, LOST, PARTITION
+from fempic.models.wall_friction import SideWallFriction
+from fempic.registry import Coefficient, Model, declare
+
+WALLS = declare("walls", "particle-wall interaction: collisions (r_n, r_t) and the friction "
+                "of the quasi-2D gap's front and back walls (mu_w)", default="restitution",
+                context=("wall_tags", "exit_tags", "depth"))
 
 NUDGE = 1e-8          # fraction of the way from a hit point to its cell's centroid
 
@@ -78,13 +84,25 @@ def reflect(u, normal, r_n, r_t):
     return -r_n * un * normal + r_t * (u - un * normal)
 
 
-class RestitutionWalls:
-    """Wall model with momentum retention r_n (normal), r_t (tangential); see module docstring."""
+@WALLS.register("restitution")
+class RestitutionWalls(Model):
+    """Wall model with momentum retention r_n (normal), r_t (tangential); see module docstring.
 
-    def __init__(self, r_n=0.90, r_t=0.99, wall_tags=(4, 5), exit_tags=(2, 3), max_rounds=6):
-        for key, val in (("walls.r_n", r_n), ("walls.r_t", r_t)):
-            if not (isinstance(val, (int, float)) and 0.0 <= val <= 1.0):
-                raise ValueError(f"{key} = {val!r}; allowed: a number in [0, 1]")
+    Context: wall_tags, exit_tags (the outlet model's particle_walls and particle_exits),
+    depth (the quasi-2D gap, for the side-wall friction; None in 3D).  ``side_friction`` is
+    the front/back-wall friction (fempic.models.wall_friction, eqs F1-F2) when walls.mu_w > 0,
+    else None."""
+
+    coefficients = (
+        Coefficient("r_n", 0.90, "-", "normal-to-wall momentum retention (Table 3)", lo=0.0,
+                    hi=1.0),
+        Coefficient("r_t", 0.99, "-", "tangent-to-wall momentum retention (Table 3)", lo=0.0,
+                    hi=1.0)) + SideWallFriction.coefficients
+
+    def __init__(self, r_n=0.90, r_t=0.99, wall_tags=(4, 5), exit_tags=(2, 3), depth=None,
+                 mu_w=0.0, janssen_k=1.0, max_rounds=6):
+        c = self.all_coefficients()
+        r_n, r_t = c["r_n"].check("walls.r_n", r_n), c["r_t"].check("walls.r_t", r_t)
         if set(wall_tags) & set(exit_tags):
             raise ValueError(f"walls: wall_tags={tuple(wall_tags)} and exit_tags="
                              f"{tuple(exit_tags)} overlap; a facet is either wall or exit")
@@ -92,6 +110,9 @@ class RestitutionWalls:
         self.wall_tags = tuple(int(t) for t in wall_tags)
         self.exit_tags = tuple(int(t) for t in exit_tags)
         self.max_rounds = int(max_rounds)
+        self.side_friction = None
+        if mu_w and janssen_k:
+            self.side_friction = SideWallFriction(mu_w, depth, janssen_k)
 
     def apply(self, parcels, x_old, locator):
         """Move every parcel from x_old (inside, in parcels.cell) to parcels.x, with walls.
@@ -167,16 +188,3 @@ class RestitutionWalls:
         parcels.cell[idx] = c
         return int(idx.size)
 
-WALL_MODELS = {"restitution": RestitutionWalls}
-
-
-def make_walls(case, **kwargs):
-    """The wall model named by case.walls.model, built from the case's walls section.
-
-    kwargs (wall_tags, exit_tags, ...) are passed on: the outlet model decides which tagged
-    boundaries are walls and which are exits for the parcels."""
-    w = case.walls
-    name = getattr(w, "model", "restitution")
-    if name not in WALL_MODELS:
-        raise ValueError(f"walls.model = {name!r}; allowed: {sorted(WALL_MODELS)}")
-    return WALL_MODELS[name](r_n=w.r_n, r_t=w.r_t, **kwargs)

@@ -1,9 +1,9 @@
 """The rig's geometry: channel, feed section, discharge section with its orifice, obstacle.
 
-``meshes/channel.geo`` is the single source of the geometry.  This module maps a
-:class:`~fempic.case.Case` to that script's constants (:func:`gmsh_parameters`), checks that
-the geometry is possible (:func:`check_geometry`, raising :class:`~fempic.case.CaseError`
-naming the case key), lets gmsh build and mesh it (:func:`build_model`), and writes it
+``channel.geo`` (package data, ``fempic/data/channel.geo``; also at ``meshes/channel.geo``) is
+the single source of the geometry.  This module maps a :class:`~fempic.case.Case` to that
+script's constants (:func:`gmsh_parameters`), lets gmsh build and mesh it
+(:func:`build_model`, after fempic.case.check_geometry has made sure it can), and writes it
 (:func:`write_msh`) or hands it to dolfinx (:func:`create_domain`).
 
 Coordinates (docs/architecture.md): x lateral in [-width/2, width/2], y up; channel proper
@@ -12,31 +12,28 @@ section below it down to y = -outlet_height, whose bottom holds the orifice |x| 
 In 3D the plane is extruded over z in [0, depth] and every obstacle spans the depth, as the
 rig's obstacles do between its glass walls.
 
-gmsh and dolfinx are imported inside the functions, so importing this module (as
-:func:`fempic.case.load_case` does for :func:`check_geometry`) is cheap.
+gmsh and dolfinx are imported inside the functions, so importing this module is cheap.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from fempic.case import Case, CaseError
+from fempic.case import SHAPES, Case, check_geometry
 
-__all__ = ["TAGS", "SHAPES", "MESHES_DIR", "GEO_FILE", "Domain", "gmsh_parameters",
-           "check_geometry", "build_model", "write_msh", "create_domain"]
+__all__ = ["TAGS", "SHAPES", "GEO_FILE", "Domain", "gmsh_parameters", "build_model",
+           "write_msh", "create_domain", "obstacle_area", "obstacle_perimeter", "fluid_area"]
 
 #: physical-group tags of the mesh (docs/architecture.md)
 TAGS: dict[str, int] = {"fluid": 1, "inlet": 2, "outlet": 3, "walls": 4, "obstacle": 5}
 
-#: obstacle.shape -> the .geo's `shape` number
-SHAPES: dict[str, int] = {"none": 0, "cylinder": 1, "plate": 2, "cube": 3}
-
-MESHES_DIR = Path(__file__).resolve().parents[1] / "meshes"
-GEO_FILE = MESHES_DIR / "channel.geo"
+#: the rig's geometry for gmsh (package data)
+GEO_FILE = Path(str(resources.files("fempic") / "data" / "channel.geo"))
 
 #: element-size growth rate of the graded mesh (size increase per unit distance)
 GROWTH = 0.2
@@ -81,16 +78,6 @@ def _tag_full_width_outlet(gmsh, case: Case) -> None:
     gmsh.model.setPhysicalName(fdim, TAGS["walls"], "walls")
 
 
-def obstacle_half_extent(case: Case) -> tuple[float, float]:
-    """(half width in x, half height in y) of the obstacle; (0, 0) for none."""
-    o = case.obstacle
-    if o.shape == "none":
-        return 0.0, 0.0
-    if o.shape == "plate":
-        return 0.5 * o.size, 0.5 * o.thickness
-    return 0.5 * o.size, 0.5 * o.size
-
-
 def obstacle_area(case: Case) -> float:
     """Exact cross-section area of the obstacle (cylinder pi L^2/4, plate L T, cube L^2)."""
     o = case.obstacle
@@ -111,57 +98,6 @@ def fluid_area(case: Case) -> float:
     return g.width * (g.height + g.feed_height + g.outlet_height) - obstacle_area(case)
 
 
-def check_geometry(case: Case) -> None:
-    """Raise CaseError naming the case key when the geometry cannot be built or meshed.
-
-    Rules: every size positive; the orifice narrower than the channel; the obstacle inside
-    the channel proper (0 <= y <= height) and clear of the side walls by at least one element
-    (mesh.size_obstacle); element sizes no larger than the features they must resolve (the
-    widths and heights of the sections, the orifice, the obstacle size L).
-    """
-    g, o, m = case.geometry, case.obstacle, case.mesh
-    W, H, Hf, Ho, Wo = g.width, g.height, g.feed_height, g.outlet_height, case.outlet.width
-    h, h_obs = m.size, m.size_obstacle
-    for key, v in [("geometry.width", W), ("geometry.height", H), ("geometry.depth", g.depth),
-                   ("geometry.feed_height", Hf), ("geometry.outlet_height", Ho),
-                   ("outlet.width", Wo), ("mesh.size", h), ("mesh.size_obstacle", h_obs),
-                   ("obstacle.size", o.size), ("obstacle.thickness", o.thickness)]:
-        if not (v > 0 and math.isfinite(v)):
-            raise CaseError(f"{key} = {v!r}: must be a positive length (m)")
-    if g.dim not in (2, 3):
-        raise CaseError(f"geometry.dim = {g.dim!r}: must be 2 or 3")
-    if o.shape not in SHAPES:
-        raise CaseError(f"obstacle.shape = {o.shape!r}: must be one of {', '.join(SHAPES)}")
-    if not (Wo < W or (Wo == W and case.outlet.model == "distributor")):
-        raise CaseError(f"outlet.width = {Wo!r}: must be smaller than geometry.width = {W:g} m "
-                        "(the orifice is a slot in the discharge section's bottom; only "
-                        "outlet.model = distributor may span the whole width, outlet.width = "
-                        "geometry.width)")
-    if o.shape != "none":
-        hx, hy = obstacle_half_extent(case)
-        if not 2 * hx < W:
-            raise CaseError(f"obstacle.size = {o.size!r}: must be smaller than geometry.width "
-                            f"= {W:g} m (the obstacle would touch or cross the side walls)")
-        gap = 0.5 * W - hx
-        if gap < h_obs:
-            raise CaseError(f"obstacle.size = {o.size!r}: leaves a gap of {gap:.4g} m to the "
-                            f"side walls, less than one element (mesh.size_obstacle = "
-                            f"{h_obs:g} m); allowed: obstacle.size <= {W - 2 * h_obs:.6g} m")
-        if not (o.center_y - hy >= 0.0 and o.center_y + hy <= H):
-            raise CaseError(f"obstacle.center_y = {o.center_y!r}: the obstacle (half height "
-                            f"{hy:g} m) must lie in the channel proper, "
-                            f"{hy:g} <= center_y <= {H - hy:g} m (geometry.height = {H:g} m)")
-        if h_obs > o.size:
-            raise CaseError(f"mesh.size_obstacle = {h_obs!r}: must be <= obstacle.size = "
-                            f"{o.size:g} m (elements larger than the obstacle)")
-    if h_obs > h:
-        raise CaseError(f"mesh.size_obstacle = {h_obs!r}: must be <= mesh.size = {h:g} m")
-    for key, v in [("geometry.width", W), ("geometry.height", H),
-                   ("geometry.feed_height", Hf), ("geometry.outlet_height", Ho),
-                   ("outlet.width", Wo)]:
-        if h > v:
-            raise CaseError(f"mesh.size = {h!r}: must be <= {key} = {v:g} m "
-                            "(at least one element across every feature)")
 
 
 # --------------------------------------------------------------------------------------------
@@ -267,7 +203,7 @@ class Domain:
 def create_domain(case: Case, comm=None, verbose: bool = False) -> Domain:
     """Mesh on rank 0 of ``comm`` (default COMM_WORLD) and distribute it with dolfinx."""
     from mpi4py import MPI
-    from fempic.compat import model_to_mesh
+    from fempic.fem.compat import model_to_mesh
     comm = MPI.COMM_WORLD if comm is None else comm
     check_geometry(case)  # the same on every rank: all raise the same CaseError
     error = None

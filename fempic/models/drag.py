@@ -9,8 +9,9 @@ All models are written in the form ``D = (18 mu_g / (rho_p d^2)) * (C_d Re / 24)
 equivalent for Ergun), which stays finite as slip -> 0: a parcel at rest in still gas feels a
 finite drag coefficient, never a division by zero.
 
-Run-time selection works like OpenFOAM's: ``make_drag("wenyu_ergun", low=0.75)`` looks the name
-up in ``DRAG_MODELS`` and passes the case file's ``[drag]`` coefficients on to the model.
+Run-time selection works like OpenFOAM's: ``DRAG.create("wenyu_ergun", low=0.75)`` (or
+``DRAG.create(case.drag)``) looks the name up in the family's table (fempic.registry) and
+passes the case file's ``[drag]`` coefficients on to the model.
 
 Helpers used by verification tests elsewhere:
 
@@ -22,27 +23,26 @@ Helpers used by verification tests elsewhere:
 from __future__ import annotations
 
 import math
-from typing import Callable, Dict, Mapping
+from typing import Callable, Mapping
 
 import numpy as np
 
-from fempic.registry import split_spec
+from fempic.errors import CaseError
+from fempic.registry import Coefficient, Model, declare
 
 __all__ = [
-    "DRAG_MODELS", "DragModel", "WenYu", "Ergun", "WenYuErgun", "make_drag", "reynolds",
+    "DRAG", "DragModel", "WenYu", "Ergun", "WenYuErgun", "reynolds",
     "terminal_velocity", "minimum_fluidisation_velocity", "drag_update", "drag_update_exact",
 ]
 
-DRAG_MODELS: Dict[str, type] = {}
+DRAG = declare("drag", "interphase drag coefficient D_p (eqs 5-8)", default="wenyu_ergun")
 
-
-def register(name: str):
-    """Class decorator: put a drag model into ``DRAG_MODELS`` under ``name``."""
-    def deco(cls):
-        cls.name = name
-        DRAG_MODELS[name] = cls
-        return cls
-    return deco
+_EPS_G_MIN = Coefficient("eps_g_min", 0.1, "-", "lower bound of the gas fraction entering "
+                         "eps_g^-n and eps_p / eps_g (only noisy projections go below 0.3)",
+                         lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+_EXPONENT = Coefficient("exponent", 2.65, "-", "Wen-Yu voidage exponent n (eq. 6)", lo=0.0)
+_A = Coefficient("a", 180.0, "-", "viscous constant of the paper's Ergun form (eq. 7)", lo=0.0)
+_B = Coefficient("b", 2.0, "-", "inertial constant of the paper's Ergun form (eq. 7)", lo=0.0)
 
 
 def reynolds(slip, d, rho_g, mu_g):
@@ -50,10 +50,10 @@ def reynolds(slip, d, rho_g, mu_g):
     return rho_g * np.abs(slip) * d / mu_g
 
 
-class DragModel:
-    """Base of the drag models: coefficient handling and the common call signature.
+class DragModel(Model):
+    """Base of the drag models: the common call signature.
 
-    Subclasses set ``defaults`` (coefficient name -> default value) and implement ``D(...)``.
+    Subclasses declare their coefficients and implement ``D(...)``.
     The coefficient ``eps_g_min`` (default 0.1) bounds the gas fraction from below before it
     enters ``eps_g^-2.65`` or ``eps_p / eps_g``: only noisy projections ever produce eps_g < 0.3
     (eps_cp = 0.6 means eps_g >= 0.4 in a physical bed), so this changes no physical state and
@@ -61,28 +61,14 @@ class DragModel:
     (a filtered eps_p slightly negative) is clipped to 1.
     """
 
-    name = "base"
-    defaults: Dict[str, float] = {"eps_g_min": 0.1}
+    coefficients = (_EPS_G_MIN,)
 
     def __init__(self, **coeffs):
-        allowed = dict(self.defaults)
-        for key in coeffs:
-            if key not in allowed:
-                raise ValueError(
-                    f"drag.{key} = {coeffs[key]!r} is not a coefficient of drag model "
-                    f"{self.name!r}; allowed: {', '.join(sorted(allowed)) or '(none)'}")
-        allowed.update(coeffs)
-        for key, val in allowed.items():
-            try:
-                val = float(val)
-            except (TypeError, ValueError):
-                raise ValueError(f"drag.{key} = {val!r} must be a number") from None
-            if not math.isfinite(val):
-                raise ValueError(f"drag.{key} = {val!r} must be finite")
-            allowed[key] = val
-        if not 0.0 < allowed["eps_g_min"] < 1.0:
-            raise ValueError(f"drag.eps_g_min = {allowed['eps_g_min']!r} must lie in (0, 1)")
-        self.coeffs = allowed
+        declared = type(self).all_coefficients()
+        unknown = set(coeffs) - set(declared)
+        if unknown:
+            raise TypeError(f"{type(self).__name__}: not coefficients: {sorted(unknown)}")
+        self.coeffs = {k: float(coeffs.get(k, c.default)) for k, c in declared.items()}
         self._check()
 
     def _check(self):
@@ -102,7 +88,7 @@ class DragModel:
         return f"{type(self).__name__}({', '.join(f'{k}={v}' for k, v in self.coeffs.items())})"
 
 
-@register("wenyu")
+@DRAG.register("wenyu")
 class WenYu(DragModel):
     r"""Wen & Yu drag, paper eqs. (5)-(6).
 
@@ -122,7 +108,7 @@ class WenYu(DragModel):
     they are kept as printed.
     """
 
-    defaults = {"eps_g_min": 0.1, "exponent": 2.65}
+    coefficients = (_EXPONENT,)
 
     def D(self, eps_g, slip, d, rho_g, mu_g, rho_p, eps_cp):
         Re = reynolds(slip, d, rho_g, mu_g)
@@ -131,7 +117,7 @@ class WenYu(DragModel):
         return 18.0 * mu_g / (rho_p * d * d) * f * eps_g ** (-self.coeffs["exponent"])
 
 
-@register("ergun")
+@DRAG.register("ergun")
 class Ergun(DragModel):
     r"""Ergun drag in the paper's form, eq. (7).
 
@@ -142,12 +128,7 @@ class Ergun(DragModel):
     150 and 1.75), eps_p = 1 - eps_g.  Finite at slip 0 (the viscous term alone remains).
     """
 
-    defaults = {"eps_g_min": 0.1, "a": 180.0, "b": 2.0}
-
-    def _check(self):
-        for key in ("a", "b"):
-            if self.coeffs[key] < 0:
-                raise ValueError(f"drag.{key} = {self.coeffs[key]!r} must be >= 0")
+    coefficients = (_A, _B)
 
     def D(self, eps_g, slip, d, rho_g, mu_g, rho_p, eps_cp):
         eps_p = 1.0 - eps_g
@@ -155,7 +136,7 @@ class Ergun(DragModel):
                 + self.coeffs["b"] * rho_g * slip / (rho_p * d))
 
 
-@register("wenyu_ergun")
+@DRAG.register("wenyu_ergun")
 class WenYuErgun(DragModel):
     r"""WenYu-Ergun blend, paper eq. (8), with the CONTINUOUS weight.
 
@@ -174,13 +155,16 @@ class WenYuErgun(DragModel):
     above, which runs from 0 to 1 and makes D continuous at both band edges.
     """
 
-    defaults = {"eps_g_min": 0.1, "exponent": 2.65, "a": 180.0, "b": 2.0,
-                "low": 0.75, "high": 0.85}
+    coefficients = (_EXPONENT, _A, _B,
+                    Coefficient("low", 0.75, "-", "lower edge of the blend band, a fraction of "
+                                "eps_cp (eq. 8)", lo=0.0),
+                    Coefficient("high", 0.85, "-", "upper edge of the blend band, a fraction of "
+                                "eps_cp (eq. 8), > low", lo=0.0))
 
     def _check(self):
         lo, hi = self.coeffs["low"], self.coeffs["high"]
-        if not 0.0 <= lo < hi:
-            raise ValueError(f"drag.low = {lo!r}, drag.high = {hi!r}: need 0 <= low < high")
+        if not lo < hi:
+            raise CaseError(f"drag.low = {lo!r}, drag.high = {hi!r}: need low < high")
         c = self.coeffs
         self._wenyu = WenYu(eps_g_min=c["eps_g_min"], exponent=c["exponent"])
         self._ergun = Ergun(eps_g_min=c["eps_g_min"], a=c["a"], b=c["b"])
@@ -197,27 +181,9 @@ class WenYuErgun(DragModel):
         return D1 + w * (D2 - D1)
 
 
-def make_drag(name, **coeffs) -> DragModel:
-    """Build the drag model registered as ``name`` with the given coefficients.
-
-    ``name`` is the case file's ``drag.model`` (a string); a mapping such as the case file's
-    ``[drag]`` table (``{"model": "ergun", "a": 150}``) or an object with a ``model`` attribute
-    is also accepted, its other entries (or its ``coeffs`` mapping) being taken as coefficients.
-    An unknown name or coefficient raises ValueError naming the key, the value and what is
-    allowed.
-    """
-    if isinstance(name, Mapping) and "model" not in name:
-        raise ValueError(f"drag.model is missing; allowed: {', '.join(sorted(DRAG_MODELS))}")
-    name, coeffs = split_spec(name, coeffs)
-    if not isinstance(name, str) or name not in DRAG_MODELS:
-        raise ValueError(f"drag.model = {name!r} is not a drag model; "
-                         f"allowed: {', '.join(sorted(DRAG_MODELS))}")
-    return DRAG_MODELS[name](**coeffs)
-
-
 def _as_model(model) -> Callable:
     if isinstance(model, str) or isinstance(model, Mapping):
-        return make_drag(model)
+        return DRAG.create(model)
     if not callable(model):
         raise ValueError(f"drag model {model!r} is neither a registered name nor a callable")
     return model

@@ -9,10 +9,10 @@ parameter     a case key mis-set; the effect's value is the true value of the ke
 physics       a term of the solver, with its parameter (0: off, and switched off where the
               case has it on; where it is on, a diagnosis searches its strength):
               ``side_wall_friction=MU_W``  Coulomb friction on the front and back walls
-                  (walls.mu_w, eq. F1 in fempic.friction);
+                  (walls.mu_w, eq. F1 in fempic.models.wall_friction);
               ``frictional_stress=PHI_F``  the bed's rate-independent Coulomb shear stress with
                   internal friction angle PHI_F in degrees (frictional.model = coulomb,
-                  eqs C1-C2 in fempic.frictional; with packing.eps_sub = 0.8 as it is meant to
+                  eqs C1-C2 in fempic.models.frictional; with packing.eps_sub = 0.8 as it is meant to
                   run, and the obstacle rough);
               ``obstacle_friction=MU_WALL``  the same Coulomb bed (PHI_F 25 deg) sliding on the
                   obstacle with Coulomb wall friction mu_wall phi instead of resting on it
@@ -38,8 +38,7 @@ from typing import Mapping
 
 import numpy as np
 
-from fempic.case import (Case, CaseError, apply_overrides, case_from_dict, case_to_dict,
-                         get_value)
+from fempic.case import Case, CaseError, apply_overrides, get_value
 
 __all__ = ["Effect", "EFFECTS", "KINDS", "apply_effects", "camera_view", "split_effects",
            "camera_sample", "case_value"]
@@ -149,23 +148,15 @@ def apply_effects(case: Case, effects: Mapping[str, float]) -> Case:
     or switched off where the case has it on; otherwise it is switched on with its value.
     Measurement effects do not change the case (see camera_view)."""
     solver, _ = split_effects(effects)
-    over, off = {}, []
+    over = {}
     for name, value in solver.items():
         e = EFFECTS[name]
         if e.kind == "physics" and e.off is not None and value == e.off:
             if case_value(case, name) != e.off:
-                off += list(e.switch_off)
+                over.update(e.switch_off)
             continue
         over.update(e.switch_on)
         over[e.key] = value
-    if off:
-        # a section switched to another model loses the old model's coefficients
-        data = case_to_dict(case)
-        for key, value in off:
-            section, leaf = key.split(".")
-            data[section] = {"model": value} if leaf == "model" else {**data[section],
-                                                                      leaf: value}
-        case = case_from_dict(data)
     return apply_overrides(case, over) if over else case
 
 

@@ -55,7 +55,6 @@ it is not (b the half width, rho_m the mixture's particle density).
 from __future__ import annotations
 
 import math
-from typing import Dict
 
 import numpy as np
 import ufl
@@ -63,43 +62,74 @@ from dolfinx import fem
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from fempic import compat
-from fempic.registry import register_in
+from fempic.fem import compat
+from fempic.registry import Coefficient, Model, declare
 
-__all__ = ["FRICTIONAL_MODELS", "SchaefferFriction", "CoulombPlastic", "make_frictional",
+__all__ = ["FRICTIONAL", "NoFrictionalStress", "SchaefferFriction", "CoulombPlastic",
            "NO_SLIP_CHOICES"]
 
-FRICTIONAL_MODELS: Dict[str, type] = {}
+FRICTIONAL = declare("frictional", "frictional shear stress of the dense bed (a model "
+                     "extension)", default="none",
+                     context=("proj", "facet_tags", "tags", "interp", "stress",
+                              "petsc_options"))
 
-#: frictional.no_slip -> the boundary names (fempic.geometry.TAGS) that are rough
+#: frictional.no_slip -> the boundary names (fempic.fem.geometry.TAGS) that are rough
 NO_SLIP_CHOICES = {"obstacle": ("obstacle",), "walls": ("walls",),
                    "obstacle+walls": ("obstacle", "walls"), "none": ()}
 
 
-def _register(name):
-    return register_in(FRICTIONAL_MODELS, name)
+@FRICTIONAL.register("none")
+class NoFrictionalStress(Model):
+    """The paper's model: the bed has no shear strength (eq. 9 alone).  ``active`` is False,
+    so the step does not call it.
+
+    Context (every frictional model): proj (fempic.fem.projection.Projector), facet_tags and
+    tags (the mesh's facet markers and the name -> marker map), interp
+    (fempic.fem.interpolation.Interpolator), stress (the particle-stress model, for
+    eps_min's p_min = tau_p(eps_min)), petsc_options ([solver.frictional])."""
+
+    active = False
+    iterations = 0
+
+    def __init__(self, proj=None, facet_tags=None, tags=None, interp=None, stress=None,
+                 petsc_options=None):
+        pass
+
+    def reset(self):
+        pass
 
 
-class _FrictionBase:
+class _FrictionBase(Model):
     """What both frictional models share: coefficients, spaces, rough boundaries, the lumped
     mass, the KSP, and the parcel side (deposit, solve, FLIP increment)."""
 
     active = True
     iterations = 1            # linear solves in the last step
+    coefficients = (
+        Coefficient("angle_deg", 25.0, "degree", "angle of internal friction phi_f of the "
+                    "beads (Coulomb yield sin(phi_f) tau_p)", lo=0.0, hi=90.0, lo_open=True,
+                    hi_open=True),
+        Coefficient("no_slip", "obstacle", kind="str", choices=tuple(NO_SLIP_CHOICES),
+                    doc="rough boundaries (u = 0 for the frictional solve, or Coulomb wall "
+                        "friction with coulomb's mu_wall): obstacle | walls | obstacle+walls | "
+                        "none"),
+        Coefficient("eps_min", 0.0, "-", "the bed has frictional strength only where the "
+                    "packing's eps_p is at least this (OpenFOAM's alphaMinFriction, MFiX's "
+                    "EPS_F_MIN): the yield pressure is tau_p where tau_p >= tau_p(eps_min), "
+                    "else 0; 0 = everywhere", lo=0.0, hi=1.0, hi_open=True))
 
-    def __init__(self, proj, facet_tags, tags, interp, angle_deg, no_slip, petsc_options,
-                 p_min=0.0):
-        if not (isinstance(p_min, (int, float)) and p_min >= 0 and math.isfinite(p_min)):
-            raise ValueError(f"frictional p_min = {p_min!r}; allowed: >= 0 (Pa, the packing "
-                             "pressure tau_p(eps_min) below which the bed has no frictional "
-                             "strength)")
-        self._p_min = fem.Constant(proj.mesh, PETSc.ScalarType(float(p_min)))
-        if not (isinstance(angle_deg, (int, float)) and 0.0 < angle_deg < 90.0):
-            raise ValueError(f"frictional.angle_deg = {angle_deg!r}; allowed: 0 < angle < 90 "
-                             "(degrees, the angle of internal friction phi_f)")
-        if no_slip not in NO_SLIP_CHOICES:
-            raise ValueError(f"frictional.no_slip = {no_slip!r}; allowed: "
-                             f"{', '.join(NO_SLIP_CHOICES)}")
+    def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
+                 angle_deg=25.0, no_slip="obstacle", eps_min=0.0):
+        c = _FrictionBase.all_coefficients()
+        angle_deg = c["angle_deg"].check("frictional.angle_deg", angle_deg)
+        no_slip = c["no_slip"].check("frictional.no_slip", no_slip)
+        eps_min = c["eps_min"].check("frictional.eps_min", eps_min)
+        p_min = 0.0
+        if eps_min > 0.0:
+            if stress is None:
+                raise ValueError("frictional.eps_min needs the particle-stress model (tau_p)")
+            p_min = float(stress.tau(np.array([eps_min]))[0])
+        self._p_min = fem.Constant(proj.mesh, PETSc.ScalarType(p_min))
         self.sin_phi = math.sin(math.radians(angle_deg))
         self.no_slip = no_slip
         self.proj, self.interp = proj, interp
@@ -189,25 +219,25 @@ class _FrictionBase:
         return v + self.interp.value(self._delta, parcels.cell, lam)
 
 
-@_register("schaeffer")
+@FRICTIONAL.register("schaeffer")
 class SchaefferFriction(_FrictionBase):
     r"""Schaeffer's frictional viscosity (S1), integrated implicitly over a step (S2).
 
-    proj: the fempic.projection.Projector (P1 deposit, lumped masses, vector space);
+    proj: the fempic.fem.projection.Projector (P1 deposit, lumped masses, vector space);
     facet_tags, tags: the mesh's facet markers and the name -> marker map; interp: the
-    fempic.interpolation.Interpolator.  Coefficients: angle_deg (phi_f, degrees), gamma_0
+    fempic.fem.interpolation.Interpolator.  Coefficients: angle_deg (phi_f, degrees), gamma_0
     (1/s), no_slip (one of NO_SLIP_CHOICES).
     """
 
-    defaults = {"angle_deg": 25.0, "gamma_0": 0.1, "no_slip": "obstacle"}
+    coefficients = (Coefficient("gamma_0", 0.1, "1/s", "regularisation strain rate: below "
+                                "yield the bed creeps at strain rates < gamma_0", lo=0.0,
+                                lo_open=True),)
 
-    def __init__(self, proj, facet_tags, tags, interp, angle_deg=25.0, gamma_0=0.1,
-                 no_slip="obstacle", petsc_options=None, p_min=0.0):
-        super().__init__(proj, facet_tags, tags, interp, angle_deg, no_slip, petsc_options,
-                         p_min)
-        if not (isinstance(gamma_0, (int, float)) and gamma_0 > 0 and math.isfinite(gamma_0)):
-            raise ValueError(f"frictional.gamma_0 = {gamma_0!r}; allowed: > 0 (1/s)")
-        self.gamma_0 = float(gamma_0)
+    def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
+                 angle_deg=25.0, no_slip="obstacle", eps_min=0.0, gamma_0=0.1):
+        super().__init__(proj, facet_tags, tags, interp, stress, petsc_options, angle_deg,
+                         no_slip, eps_min)
+        self.gamma_0 = self.all_coefficients()["gamma_0"].check("frictional.gamma_0", gamma_0)
         self.u_prev = fem.Function(self.V)             # lagged velocity for mu_f
         u, w = ufl.TrialFunction(self.V), ufl.TestFunction(self.V)
         self.mu_f = self._viscosity(self.u_prev)
@@ -236,7 +266,7 @@ class SchaefferFriction(_FrictionBase):
         return self.u, jw / rho_f[:, None]
 
 
-@_register("coulomb")
+@FRICTIONAL.register("coulomb")
 class CoulombPlastic(_FrictionBase):
     r"""Rate-independent Coulomb plasticity: the exact yield of (S1) with gamma_0 -> 0, solved
     by the augmented Lagrangian method (Glowinski's ALG2, as for Bingham fluids).
@@ -277,23 +307,26 @@ class CoulombPlastic(_FrictionBase):
     without it (the parcels' wall collisions take the rest).  Omitted: u = 0 there.
     """
 
-    defaults = {"angle_deg": 25.0, "no_slip": "obstacle", "max_it": 30, "tol": 1e-3}
+    coefficients = (
+        Coefficient("max_it", 30, "-", "augmented-Lagrangian iterations per step, at most",
+                    kind="int", lo=1),
+        Coefficient("tol", 1e-3, "-", "relative L2 tolerance of |dev D(u) - gamma| and of the "
+                    "change of gamma", lo=0.0, hi=1.0, lo_open=True, hi_open=True),
+        Coefficient("mu_wall", None, "-", "Coulomb friction coefficient of the beads on the "
+                    "rough boundaries (frictional.no_slip): they slide where the wall traction "
+                    "reaches mu_wall phi (eq. C3); omitted: they stick (u = 0)", lo=0.0,
+                    lo_open=True))
 
-    def __init__(self, proj, facet_tags, tags, interp, angle_deg=25.0, no_slip="obstacle",
-                 max_it=30, tol=1e-3, mu_wall=None, petsc_options=None, p_min=0.0):
-        super().__init__(proj, facet_tags, tags, interp, angle_deg, no_slip, petsc_options,
-                         p_min)
-        if not (isinstance(max_it, int) and max_it >= 1):
-            raise ValueError(f"frictional.max_it = {max_it!r}; allowed: an integer >= 1")
-        if not (isinstance(tol, (int, float)) and 0 < tol < 1):
-            raise ValueError(f"frictional.tol = {tol!r}; allowed: 0 < tol < 1")
-        if mu_wall is not None and not (isinstance(mu_wall, (int, float)) and mu_wall > 0
-                                        and math.isfinite(mu_wall)):
-            raise ValueError(f"frictional.mu_wall = {mu_wall!r}; allowed: > 0 (the beads' "
-                             "Coulomb friction coefficient on the rough boundaries), or omitted "
-                             "(they stick)")
-        self.max_it, self.tol = int(max_it), float(tol)
-        self.mu_wall = None if mu_wall is None else float(mu_wall)
+    def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
+                 angle_deg=25.0, no_slip="obstacle", eps_min=0.0, max_it=30, tol=1e-3,
+                 mu_wall=None):
+        super().__init__(proj, facet_tags, tags, interp, stress, petsc_options, angle_deg,
+                         no_slip, eps_min)
+        c = self.all_coefficients()
+        self.max_it = c["max_it"].check("frictional.max_it", max_it)
+        self.tol = c["tol"].check("frictional.tol", tol)
+        self.mu_wall = None if mu_wall is None else c["mu_wall"].check("frictional.mu_wall",
+                                                                       mu_wall)
         mesh, gd = self.mesh, self.gdim
         T0 = compat.tensor_space(mesh, 0, "DG")
         S0 = compat.scalar_space(mesh, 0, "DG")
@@ -436,22 +469,3 @@ class CoulombPlastic(_FrictionBase):
         self.iterations = it
         return self.u, jw / rho_f[:, None]
 
-
-def make_frictional(case, proj, facet_tags, tags, interp, stress=None):
-    """The case's frictional stress (``[frictional]``), or None for model "none"; stress (the
-    case's particle-stress model, fempic.stress) turns ``eps_min`` into p_min = tau_p(eps_min)."""
-    sec = case.frictional
-    if sec.model == "none":
-        return None
-    if sec.model not in FRICTIONAL_MODELS:
-        raise ValueError(f"frictional.model = {sec.model!r}; allowed: none, "
-                         f"{', '.join(sorted(FRICTIONAL_MODELS))}")
-    opts = dict(getattr(case.solver, "frictional", None) or {})
-    coeffs = dict(sec.coeffs)
-    eps_min = float(coeffs.pop("eps_min", 0.0) or 0.0)
-    if eps_min > 0.0:
-        if stress is None:
-            raise ValueError("frictional.eps_min needs the particle-stress model (tau_p)")
-        coeffs["p_min"] = float(stress.tau(np.array([eps_min]))[0])
-    return FRICTIONAL_MODELS[sec.model](proj, facet_tags, tags, interp,
-                                        petsc_options=opts, **coeffs)

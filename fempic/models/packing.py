@@ -1,25 +1,13 @@
-r"""Particle normal stress (paper eq. 9) and the packing treatment of its gradient (eq. 4).
+r"""The packing: how eq. (4)'s stress-gradient term is integrated over a step (``packing.model``).
 
-Two families, each a small registry selected by name from the case file:
+``-grad(tau_p) / (eps_p rho_p)`` with tau_p of fempic.models.stress:
+``"implicit"`` -> :class:`ImplicitPacking` (a nonlinear backward-Euler granular-pressure
+projection, stable at the paper's dt = 5e-4 s for beds at eps_cp), ``"explicit"`` ->
+:class:`ExplicitPacking` (the plain explicit gradient, for comparison).
 
-- ``STRESS_MODELS`` (``stress.model``): ``"harris_crighton"`` -> :class:`HarrisCrighton`, the
-  stress tau_p(eps_p) itself, with its derivative and its inverse.
-- ``PACKING_MODELS`` (``packing.model``): how the stress gradient term of eq. (4),
-  ``-grad(tau_p) / (eps_p rho_p)``, is integrated over a time step:
-  ``"implicit"`` -> :class:`ImplicitPacking` (a nonlinear backward-Euler granular-pressure
-  projection, stable at the paper's dt = 5e-4 s for beds at eps_cp), ``"explicit"`` ->
-  :class:`ExplicitPacking` (the plain explicit gradient, for comparison).
-
-Why the packing term must be implicit (paper.md, "How stiff the packing stress is"): the stress
-acts like a pressure with wave speed c = sqrt(tau_p'(eps_p) / rho_p); with Table 3's parameters
-c = 9.3 m/s at eps_p = 0.59 and 93 m/s at 0.599, so an explicit update on 3.33 mm cells needs
-dt < 3.6e-4 s resp. 3.6e-5 s, and at eps_cp the zeta branch gives 5.4e8 Pa.  A packed bed
-reaches those fractions by Poisson noise in the parcel count alone.
-
-The implicit projection (see :class:`ImplicitPacking` and docs/models.md)
---------------------------------------------------------------------------
-The time loop first pushes the parcels with drag, gravity and the gas pressure gradient (the
-predictor) and projects their volume fraction eps* onto P1.  The stress term of eq. (4),
+The implicit projection (:class:`ImplicitPacking`, docs/models.md).  The time loop first
+pushes the parcels with drag, gravity and the gas pressure gradient (the predictor) and
+projects their volume fraction eps* onto P1.  The stress term of eq. (4),
 integrated implicitly together with the drag over the step, adds to each parcel the correction
 
     du = -dt / (1 + D dt) * grad(phi) / (eps_p rho_p),       phi = tau_p(eps^{n+1}),
@@ -39,204 +27,19 @@ branch, i.e. only where the excess volume cannot be pushed away within the step.
 """
 from __future__ import annotations
 
-import math
 import warnings
-from typing import Dict, Mapping
 
 import numpy as np
 
-from fempic.registry import register_in, split_spec
+from fempic.registry import Coefficient, Model, declare
 
-__all__ = [
-    "STRESS_MODELS", "PACKING_MODELS", "HarrisCrighton", "make_stress", "ImplicitPacking",
-    "ExplicitPacking", "make_packing", "correction_velocity", "packing_coefficient",
-]
+__all__ = ["PACKING", "Packing", "ImplicitPacking", "ExplicitPacking", "correction_velocity",
+           "packing_coefficient"]
 
+PACKING = declare("packing", "integration of the stress gradient of eq. (4) over a step",
+                  default="implicit",
+                  context=("stress", "V", "rho_p", "facet_tags", "open_tags", "petsc_options"))
 
-# ----------------------------------------------------------------------------------------------
-# Stress models
-# ----------------------------------------------------------------------------------------------
-
-STRESS_MODELS: Dict[str, type] = {}
-
-
-_register = register_in
-
-
-def _number(key, value, lo=None, hi=None, lo_open=True, hi_open=True):
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{key} = {value!r} must be a number") from None
-    ok = math.isfinite(v)
-    if lo is not None:
-        ok = ok and (v > lo if lo_open else v >= lo)
-    if hi is not None:
-        ok = ok and (v < hi if hi_open else v <= hi)
-    if not ok:
-        lb = "(" if lo_open else "["
-        rb = ")" if hi_open else "]"
-        raise ValueError(f"{key} = {value!r} is out of range; allowed: "
-                         f"{lb}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}{rb}")
-    return v
-
-
-@_register(STRESS_MODELS, "harris_crighton")
-class HarrisCrighton:
-    r"""Harris & Crighton particle normal stress, paper eq. (9):
-
-        tau_p(eps_p) = p_s eps_p^beta / max(eps_cp - eps_p, zeta (1 - eps_p))      (Pa)
-
-    Parameters (Table 3): p_s = 100 Pa (``stress.p_s``), beta = 3 (``stress.beta``),
-    zeta = 1e-7 (``stress.zeta``), eps_cp = 0.60 (``particles.eps_cp``).
-
-    The denominator switches from the first to the second ("zeta") branch at
-    eps_s = (eps_cp - zeta) / (1 - zeta), just below eps_cp; beyond it tau_p grows like
-    p_s eps^beta / (zeta (1 - eps)), finite up to eps_p -> 1.  tau_p is continuous and strictly
-    increasing on [0, 1); its derivative jumps down at eps_s (from ~1e16 Pa to ~1e9 Pa with
-    Table 3).  Negative eps_p (possible after a smoothing filter) gives tau_p = 0.
-
-    Methods: ``tau(eps)``, ``dtau(eps)`` (d tau_p / d eps_p, each branch differentiated),
-    ``eps_of_tau(tau)`` (the inverse on [0, 1), vectorised safeguarded Newton).
-    """
-
-    def __init__(self, p_s, beta, zeta, eps_cp):
-        self.p_s = _number("stress.p_s", p_s, lo=0.0)
-        self.beta = _number("stress.beta", beta, lo=0.0)
-        self.zeta = _number("stress.zeta", zeta, lo=0.0, hi=1.0)
-        self.eps_cp = _number("particles.eps_cp", eps_cp, lo=0.0, hi=1.0)
-        if self.zeta >= self.eps_cp:
-            raise ValueError(f"stress.zeta = {zeta!r} must be smaller than particles.eps_cp = "
-                             f"{eps_cp!r}")
-        #: where the zeta branch takes over
-        self.eps_s = (self.eps_cp - self.zeta) / (1.0 - self.zeta)
-        self.tau_s = float(self.tau(self.eps_s))
-
-    def __repr__(self):
-        return (f"HarrisCrighton(p_s={self.p_s}, beta={self.beta}, zeta={self.zeta}, "
-                f"eps_cp={self.eps_cp})")
-
-    def _denominator(self, e):
-        return np.maximum(self.eps_cp - e, self.zeta * (1.0 - e))
-
-    def tau(self, eps_p):
-        """tau_p(eps_p), eq. (9), Pa; eps_p < 0 -> 0; eps_p >= 1 -> inf."""
-        e = np.asarray(eps_p, dtype=float)
-        ep = np.maximum(e, 0.0)
-        with np.errstate(divide="ignore"):
-            out = self.p_s * ep ** self.beta / self._denominator(ep)
-        return np.where(e >= 1.0, np.inf, out)
-
-    def dtau(self, eps_p):
-        r"""d tau_p / d eps_p (Pa).
-
-        first branch (eps_cp - e >= zeta (1 - e)):
-            p_s beta e^(beta-1) / (eps_cp - e) + p_s e^beta / (eps_cp - e)^2
-        zeta branch:
-            p_s beta e^(beta-1) / (zeta (1 - e)) + p_s e^beta / (zeta (1 - e)^2)
-        At the switch point eps_s the first branch's (left) value is returned.
-        """
-        e = np.maximum(np.asarray(eps_p, dtype=float), 0.0)
-        a = self.eps_cp - e
-        b = self.zeta * (1.0 - e)
-        first = a >= b
-        den = np.where(first, a, b)
-        dden = np.where(first, -1.0, -self.zeta)        # d(den)/d eps
-        with np.errstate(divide="ignore", invalid="ignore"):
-            num = self.p_s * e ** self.beta
-            dnum = self.p_s * self.beta * e ** (self.beta - 1.0)
-            out = dnum / den - num * dden / (den * den)
-        return np.where(e >= 1.0, np.inf, out)
-
-    def eps_of_tau(self, tau, tol=1e-15, max_it=200, guess=None):
-        r"""Inverse of eq. (9): the eps_p in [0, 1) with tau_p(eps_p) = tau (vectorised).
-
-        Safeguarded Newton on h(e) = log tau_p(e) - log tau (monotone increasing), inside a
-        bracket that is known analytically for each branch, falling back to bisection whenever
-        a Newton step leaves the bracket.  With K = tau / p_s:
-          first branch (tau <= tau_s):  e in [max(0, eps_cp - eps_cp^beta / K),
-                                               min(eps_s, (K eps_cp)^(1/beta))]
-          zeta branch (tau > tau_s):    e in [max(eps_s, 1 - 1/(zeta K)),
-                                               1 - eps_s^beta / (zeta K)]
-        tau <= 0 -> 0.  guess (same shape as tau, optional): a starting point, e.g. the
-        previous Newton iterate's eps (used where it lies inside the bracket).
-        """
-        t = np.asarray(tau, dtype=float)
-        shape = t.shape
-        t = t.ravel()
-        out = np.zeros_like(t)
-        pos = t > 0.0
-        if not np.any(pos):
-            return out.reshape(shape)
-        tp = t[pos]
-        K = tp / self.p_s
-        beta, ecp, es, z = self.beta, self.eps_cp, self.eps_s, self.zeta
-        first = tp <= self.tau_s
-        with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-            lo = np.where(first, np.maximum(0.0, ecp - ecp ** beta / K),
-                          np.maximum(es, 1.0 - 1.0 / (z * K)))
-            hi = np.where(first, np.minimum(es, (K * ecp) ** (1.0 / beta)),
-                          1.0 - es ** beta / (z * K))
-        hi = np.minimum(np.maximum(hi, lo), np.nextafter(1.0, 0.0))
-        logt = np.log(tp)
-        x = 0.5 * (lo + hi)
-        if guess is not None:
-            g0 = np.asarray(guess, dtype=float).ravel()[pos]
-            inside = (g0 > lo) & (g0 < hi)
-            x[inside] = g0[inside]
-        active = np.ones(x.shape, dtype=bool)
-        for _ in range(max_it):
-            xa = x[active]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ta = self.tau(xa)
-                h = np.log(ta) - logt[active]
-                dh = self.dtau(xa) / ta
-            # bracket update (h increasing)
-            lo_a, hi_a = lo[active], hi[active]
-            lo_a = np.where(h < 0.0, xa, lo_a)
-            hi_a = np.where(h > 0.0, xa, hi_a)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                xn = xa - h / dh
-            bad = ~np.isfinite(xn) | (xn <= lo_a) | (xn >= hi_a)
-            xn = np.where(bad, 0.5 * (lo_a + hi_a), xn)
-            step = np.abs(xn - xa)
-            lo[active], hi[active], x[active] = lo_a, hi_a, xn
-            done = (step <= tol * np.maximum(xn, 1e-300)) | (h == 0.0) | \
-                   (hi_a - lo_a <= 4.0 * np.spacing(np.maximum(hi_a, 1e-300)))
-            idx = np.flatnonzero(active)
-            active[idx[done]] = False
-            if not np.any(active):
-                break
-        out[pos] = x
-        return out.reshape(shape)
-
-
-def make_stress(name, eps_cp, **coeffs):
-    """Build the stress model ``name`` (the case file's ``stress.model``).
-
-    ``name`` may also be the case file's ``[stress]`` table as a mapping
-    (``{"model": "harris_crighton", "p_s": 100, "beta": 3, "zeta": 1e-7}``) or an object with
-    ``model``, ``p_s``, ``beta``, ``zeta`` (and optionally ``coeffs``) attributes.
-    """
-    name, coeffs = split_spec(name, coeffs, attrs=("p_s", "beta", "zeta"))
-    if not isinstance(name, str) or name not in STRESS_MODELS:
-        raise ValueError(f"stress.model = {name!r} is not a stress model; "
-                         f"allowed: {', '.join(sorted(STRESS_MODELS))}")
-    cls = STRESS_MODELS[name]
-    allowed = ("p_s", "beta", "zeta")
-    for key in coeffs:
-        if key not in allowed:
-            raise ValueError(f"stress.{key} = {coeffs[key]!r} is not a coefficient of stress "
-                             f"model {name!r}; allowed: {', '.join(allowed)}")
-    missing = [k for k in allowed if k not in coeffs]
-    if missing:
-        raise ValueError(f"stress.{missing[0]} is missing for stress model {name!r}")
-    return cls(eps_cp=eps_cp, **coeffs)
-
-
-# ----------------------------------------------------------------------------------------------
-# Per-parcel correction
-# ----------------------------------------------------------------------------------------------
 
 def packing_coefficient(dt, rho_p, D=0.0):
     """c = dt^2 / (rho_p (1 + D dt)) (m^3 s^2 / kg... i.e. m^2 / Pa), vectorised over D (1/s).
@@ -267,31 +70,51 @@ def correction_velocity(grad_phi_at_parcels, eps_p_at_parcels, D_at_parcels, rho
     return g * (fac[..., None] if g.ndim > fac.ndim else fac)
 
 
-# ----------------------------------------------------------------------------------------------
-# Packing models
-# ----------------------------------------------------------------------------------------------
+class Packing(Model):
+    """What every packing model has: the P1 space, the phi Function, the packing
+    coefficient c, the sub-filter target and the per-parcel correction.
 
-PACKING_MODELS: Dict[str, type] = {}
+    Context (the same for every packing model): stress (fempic.models.stress), V (the P1
+    space of phi), rho_p (particles.density), facet_tags and open_tags (the boundaries where
+    the material leaves freely: phi = 0 there; the implicit model's Dirichlet rows),
+    petsc_options ([solver.packing]).
+    """
 
+    coefficients = (
+        Coefficient("eps_sub", 0.0, "-", "the packing also sees the unfiltered deposit's "
+                    "excess above this eps_p: eps* = F(eps) + max(0, eps_raw - eps_sub); 0 = "
+                    "off", lo=0.0, hi=1.0, hi_open=True),
+        Coefficient("eps_min", 0.01, "-", "floor of eps_p in the correction's 1 / eps_p "
+                    "(isolated parcels in nearly empty cells)", lo=0.0, hi=1.0, lo_open=True,
+                    hi_open=True))
 
-class _PackingBase:
-    """Shared pieces: the P1 space, the phi Function, the per-parcel correction."""
-
-    name = "base"
-    #: coefficients a case file's [packing] table may set (discovered by fempic.case)
-    defaults = {"eps_min": 0.01}
-
-    def __init__(self, stress, V, rho_p=None, eps_min=0.01, eps_sub=0.0):
+    def __init__(self, stress, V, rho_p=None, facet_tags=None, open_tags=(),
+                 petsc_options=None, eps_min=0.01, eps_sub=0.0):
+        from dolfinx import fem
+        c = Packing.all_coefficients()
         self.stress = stress
         self.V = V
-        self.rho_p = None if rho_p is None else _number("particles.density", rho_p, lo=0.0)
-        self.eps_min = eps_min
-        self.eps_sub = _number("packing.eps_sub", eps_sub, lo=0.0, hi=1.0, lo_open=False)
-        from dolfinx import fem
+        if rho_p is not None and not rho_p > 0:
+            raise ValueError(f"particles.density = {rho_p!r}: must be > 0")
+        self.rho_p = None if rho_p is None else float(rho_p)
+        self.eps_min = c["eps_min"].check("packing.eps_min", eps_min)
+        self.eps_sub = c["eps_sub"].check("packing.eps_sub", eps_sub)
         self.phi = fem.Function(V, name="phi")
+        self._c = None
         self.iterations = 0
         self.residual = 0.0
         self.converged = True
+
+    def coefficient(self, eps_p, beta, dt):
+        """c = dt^2 / (rho_p (1 + D dt)) at the nodes (a P1 Function on eps_p's space), with
+        D = beta / (rho_p eps_p) the local volume-averaged drag coefficient; eps_p and beta
+        are the deposited P1 fields (:func:`packing_coefficient`)."""
+        from dolfinx import fem
+        if self._c is None or self._c.function_space != eps_p.function_space:
+            self._c = fem.Function(eps_p.function_space)
+        D = beta.x.array / (self.rho_p * np.maximum(eps_p.x.array, 1e-8))
+        self._c.x.array[:] = packing_coefficient(dt, self.rho_p, D)
+        return self._c
 
     def _nodal(self, eps_star):
         """Owned nodal values of eps* (a Function on V, or on another scalar space)."""
@@ -324,7 +147,7 @@ class _PackingBase:
         if not self.eps_sub > 0.0:
             return eps_filtered
         from dolfinx import fem
-        from fempic import compat
+        from fempic.fem import compat
         out = fem.Function(eps_filtered.function_space, name="eps_packing")
         out.x.array[:] = eps_filtered.x.array + np.maximum(eps_raw.x.array - self.eps_sub, 0.0)
         compat.scatter_forward(out)
@@ -340,15 +163,15 @@ class _PackingBase:
                                    rho_p, dt, self.eps_min)
 
     def _store(self, phi_owned):
-        from fempic import compat
+        from fempic.fem import compat
         n = phi_owned.size
         self.phi.x.array[:n] = phi_owned
         compat.scatter_forward(self.phi)
         return self.phi
 
 
-@_register(PACKING_MODELS, "explicit")
-class ExplicitPacking(_PackingBase):
+@PACKING.register("explicit")
+class ExplicitPacking(Packing):
     r"""Plain explicit stress: phi = tau_p(eps*) at the nodes, no solve.
 
     The caller applies the same correction as for the implicit model,
@@ -363,8 +186,8 @@ class ExplicitPacking(_PackingBase):
         return self._store(self.stress.tau(e))
 
 
-@_register(PACKING_MODELS, "implicit")
-class ImplicitPacking(_PackingBase):
+@PACKING.register("implicit")
+class ImplicitPacking(Packing):
     r"""Nonlinear implicit (backward-Euler) granular-pressure projection.
 
     Solves, for the stress at the new level phi = tau_p(eps^{n+1}) (P1),
@@ -400,7 +223,8 @@ class ImplicitPacking(_PackingBase):
     eps in [0, 1) and phi >= 0.  Initial guess: the previous step's phi, else
     tau_p(min(eps*, eps_cp (1 - 1e-3))).  Converged when max_i |R_i| / m_i <= rtol max_i eps*_i.
 
-    Open boundaries (``open_dofs``): where the material leaves freely (the outlet orifice)
+    Open boundaries (``open_tags``, the outlet's boundaries where phi = 0; facet tags in
+    ``facet_tags``): where the material leaves freely (the outlet orifice)
     nothing confines it beyond the boundary, so the granular pressure vanishes there:
     phi = 0 at those nodes (a Dirichlet row in R and J) instead of the zero-flux condition,
     which would act on the bed like a closed wall and hold it over the orifice.
@@ -412,19 +236,31 @@ class ImplicitPacking(_PackingBase):
     parcel du = ``correction_velocity(grad(phi)(x_p), eps*(x_p), D(x_p), rho_p, dt)``.
     """
 
-    defaults = {"eps_min": 0.01, "rtol": 1e-10, "max_it": 60, "eps_switch": None,
-                "use_previous": True, "raise_on_failure": False}
+    coefficients = (
+        Coefficient("rtol", 1e-10, "-", "Newton tolerance: max_i |R_i| / m_i <= rtol max eps*",
+                    lo=0.0, lo_open=True),
+        Coefficient("max_it", 60, "-", "Newton iterations per step, at most", kind="int",
+                    lo=1),
+        Coefficient("eps_switch", None, "-", "below this eps_p the Newton update is taken in "
+                    "eps, above it in phi; omitted: eps_cp / 2", lo=0.0, hi=1.0, lo_open=True,
+                    hi_open=True),
+        Coefficient("use_previous", True, kind="bool",
+                    doc="start Newton from the previous step's phi"),
+        Coefficient("raise_on_failure", False, kind="bool",
+                    doc="a Newton that does not converge raises instead of warning"))
 
-    def __init__(self, stress, V, rho_p=None, rtol=1e-10, max_it=60, petsc_options=None,
-                 eps_min=0.01, eps_switch=None, use_previous=True, raise_on_failure=False,
-                 open_dofs=None, eps_sub=0.0):
+    def __init__(self, stress, V, rho_p=None, facet_tags=None, open_tags=(),
+                 petsc_options=None, eps_min=0.01, eps_sub=0.0, rtol=1e-10, max_it=60,
+                 eps_switch=None, use_previous=True, raise_on_failure=False):
         super().__init__(stress, V, rho_p=rho_p, eps_min=eps_min, eps_sub=eps_sub)
         import ufl
         from dolfinx import fem
         from petsc4py import PETSc
-        from fempic import compat
+        from fempic.fem import compat
 
-        self.rtol = _number("packing.rtol", rtol, lo=0.0)
+        if not rtol > 0:
+            raise ValueError(f"packing.rtol = {rtol!r}: must be > 0")
+        self.rtol = float(rtol)
         self.max_it = int(max_it)
         self.use_previous = bool(use_previous)
         self.raise_on_failure = bool(raise_on_failure)
@@ -457,8 +293,7 @@ class ImplicitPacking(_PackingBase):
         self._ksp = compat.ksp(self._comm, f"fempic_packing_{id(self)}_", opts)
 
         # phi = 0 on open boundaries: owned local dof indices, and their global rows
-        self._open = np.zeros(0, dtype=np.int32) if open_dofs is None else \
-            np.asarray(open_dofs, dtype=np.int32)
+        self._open = compat.boundary_dofs(V, facet_tags, open_tags)
         self._open = self._open[self._open < self._nown]
         lo = V.dofmap.index_map.local_range[0]
         self._open_rows = (self._open + lo).astype(PETSc.IntType)
@@ -470,7 +305,7 @@ class ImplicitPacking(_PackingBase):
     def _stiffness_form(self, coef, dt):
         import ufl
         from dolfinx import fem
-        from fempic import compat
+        from fempic.fem import compat
         if coef is None:
             if self.rho_p is None:
                 raise ValueError("ImplicitPacking.solve: coef=None needs rho_p (particles.density)")
@@ -495,7 +330,7 @@ class ImplicitPacking(_PackingBase):
         return self._form_const
 
     def _assemble(self, coef, dt):
-        from fempic import compat
+        from fempic.fem import compat
         frm = self._stiffness_form(coef, dt)
         self._K = compat.assemble_matrix(frm, A=self._K)
         if self._J is None:
@@ -524,7 +359,8 @@ class ImplicitPacking(_PackingBase):
     def solve(self, eps_star, dt, coef=None, phi0=None):
         """Solve (P) for phi (returned as the P1 Function ``self.phi``)."""
         from petsc4py import PETSc
-        dt = _number("time.dt", dt, lo=0.0)
+        if not dt > 0:
+            raise ValueError(f"time.dt = {dt!r}: must be > 0")
         b = self._nodal(eps_star)
         if self._gany(~np.isfinite(b)):
             raise ValueError("ImplicitPacking.solve: eps* has non-finite values")
@@ -617,7 +453,7 @@ class ImplicitPacking(_PackingBase):
     def eps_new_function(self):
         """eps^{n+1} = eps(phi) at the nodes, as a new P1 Function (for diagnostics/tests)."""
         from dolfinx import fem
-        from fempic import compat
+        from fempic.fem import compat
         f = fem.Function(self.V, name="eps_new")
         f.x.array[:self._nown] = self.eps_new
         compat.scatter_forward(f)
@@ -626,25 +462,3 @@ class ImplicitPacking(_PackingBase):
     def reset(self):
         """Forget the previous phi (the next solve starts from tau_p(min(eps*, ~eps_cp)))."""
         self._have_previous = False
-
-
-def make_packing(name, stress, V, **options):
-    """Build the packing model ``name`` (the case file's ``packing.model``).
-
-    ``name`` may also be the ``[packing]`` table (a mapping with ``model``) or an object with
-    ``model`` and ``coeffs``; ``options`` are passed to the model (e.g. ``rho_p``,
-    ``petsc_options`` from the case's ``[solver.packing]``, ``rtol``).
-    """
-    name, options = split_spec(name, options)
-    if not isinstance(name, str) or name not in PACKING_MODELS:
-        raise ValueError(f"packing.model = {name!r} is not a packing model; "
-                         f"allowed: {', '.join(sorted(PACKING_MODELS))}")
-    cls = PACKING_MODELS[name]
-    import inspect
-    allowed = [p for p in inspect.signature(cls.__init__).parameters
-               if p not in ("self", "stress", "V")]
-    for key in options:
-        if key not in allowed:
-            raise ValueError(f"packing.{key} = {options[key]!r} is not an option of packing "
-                             f"model {name!r}; allowed: {', '.join(allowed)}")
-    return cls(stress, V, **options)

@@ -31,8 +31,36 @@ def scalar_space(mesh, degree=1, family="CG"):
     return dolfinx.fem.FunctionSpace(mesh, (family, degree))
 
 
-def vector_space(mesh, degree=2, family="CG"):
-    return dolfinx.fem.VectorFunctionSpace(mesh, (family, degree))
+def vector_space(mesh, degree=2, family="CG", dim=None):
+    """Vector Lagrange space; dim components (default: the geometric dimension)."""
+    if dim is None or dim == mesh.geometry.dim:
+        return dolfinx.fem.VectorFunctionSpace(mesh, (family, degree))
+    return dolfinx.fem.VectorFunctionSpace(mesh, (family, degree), dim=dim)
+
+
+def element_info(V):
+    """(family name, degree, block size) of a function space's element."""
+    el = V.ufl_element()
+    return el.family(), el.degree(), V.dofmap.index_map_bs
+
+
+def needs_dof_transformations(V):
+    return bool(V.element.needs_dof_transformations)
+
+
+def is_discontinuous(family):
+    return "Discontinuous" in family or family in ("DG", "DQ")
+
+
+def boundary_dofs(V, facet_tags, tags):
+    """Local dof indices of V on the facets carrying any of ``tags`` (none: empty)."""
+    if facet_tags is None or not tags:
+        return np.zeros(0, dtype=np.int32)
+    mesh = V.mesh
+    fdim = mesh.topology.dim - 1
+    facets = np.concatenate([facet_tags.find(t) for t in tags] + [np.zeros(0, np.int32)])
+    return np.asarray(dolfinx.fem.locate_dofs_topological(V, fdim, facets.astype(np.int32)),
+                      dtype=np.int32)
 
 
 def tensor_space(mesh, degree=0, family="DG"):
@@ -62,6 +90,14 @@ def expression(expr, V):
 def petsc_vector(u):
     """The PETSc vector behind a Function (u.vector in 0.5)."""
     return u.vector
+
+
+def petsc_create_matrix(a):
+    return dolfinx.fem.petsc.create_matrix(a)
+
+
+def petsc_create_vector(L):
+    return dolfinx.fem.petsc.create_vector(L)
 
 
 def scatter_forward(u):
@@ -164,6 +200,11 @@ def dirichlet_bc(value, V, facet_dim, facets):
     if isinstance(value, dolfinx.fem.Function):
         return dolfinx.fem.dirichletbc(value, dofs)
     return dolfinx.fem.dirichletbc(np.asarray(value, dtype=ScalarType), dofs, V)
+
+
+def dirichlet_bc_on_dofs(value, dofs, V):
+    """A constant Dirichlet condition on the given dofs of V (or of a subspace of V)."""
+    return dolfinx.fem.dirichletbc(ScalarType(value), dofs, V)
 
 
 def ksp(comm, prefix, options):

@@ -18,18 +18,32 @@ from __future__ import annotations
 
 import numpy as np
 
-from fempic.geometry import TAGS
-from fempic.observables import MassFluxMeter
+from fempic.fem.geometry import TAGS
+from fempic.observe.observables import MassFluxMeter
+from fempic.registry import Coefficient, Model, declare
+
+OUTLET = declare("outlet", "the L-valve's stand-in at the bottom of the discharge section",
+                 default="orifice")
 
 
-class Orifice:
+class Outlet(Model):
+    """What every outlet model has: the slot's width in the discharge section's flat bottom
+    (meshes/channel.geo cuts it for every model; tag 3)."""
+
+    coefficients = (Coefficient("width", 0.0113, "m", "orifice width (the control parameter; "
+                                "m_dot is a result)", lo=0.0, lo_open=True),)
+
+    def __init__(self, width=0.0113):
+        self.width = float(width)
+
+    def boundaries(self, tags, gdim):  # pragma: no cover - every model defines it
+        raise NotImplementedError
+
+
+@OUTLET.register("orifice")
+class Orifice(Outlet):
     """The default: the slot orifice is open.  Gas: p = 0 (ambient) there; parcels crossing
     it leave the domain (counted); the granular pressure vanishes there (phi = 0)."""
-    name = "orifice"
-    defaults: dict = {}
-
-    def __init__(self, **coeffs):
-        _no_coeffs(self.name, coeffs)
 
     def boundaries(self, tags, gdim):
         return dict(pressure={tags["inlet"]: 0.0, tags["outlet"]: 0.0}, velocity={},
@@ -38,10 +52,10 @@ class Orifice:
                     particle_exits=(tags["outlet"],), packing_open=(tags["outlet"],))
 
 
-class Closed(Orifice):
+@OUTLET.register("closed")
+class Closed(Outlet):
     """The valve shut: the orifice is a wall for gas (no slip) and parcels.  A bed settles
     and stays (the settling-bed verification)."""
-    name = "closed"
 
     def boundaries(self, tags, gdim):
         return dict(pressure={tags["inlet"]: 0.0}, velocity={},
@@ -50,18 +64,19 @@ class Closed(Orifice):
                     particle_exits=(), packing_open=())
 
 
-class Distributor(Orifice):
+@OUTLET.register("distributor")
+class Distributor(Outlet):
     """A porous gas distributor in place of the orifice (a fluidised bed; the L-valve's
     aeration): parcels reflect, gas enters upward with the velocity `aeration` (m/s, the
-    gas velocity v_g at the distributor; its superficial velocity is eps_g v_g there)."""
-    name = "distributor"
-    defaults = {"aeration": 0.0}
+    gas velocity v_g at the distributor; its superficial velocity is eps_g v_g there).
+    outlet.width = geometry.width makes it span the whole bottom."""
 
-    def __init__(self, aeration=0.0, **coeffs):
-        _no_coeffs(self.name, coeffs)
+    coefficients = (Coefficient("aeration", 0.0, "m/s", "gas velocity entering through the "
+                                "distributor (upward > 0)"),)
+
+    def __init__(self, width=0.0113, aeration=0.0):
+        super().__init__(width)
         self.aeration = float(aeration)
-        if not np.isfinite(self.aeration):
-            raise ValueError(f"outlet.aeration = {aeration!r}: must be a finite velocity in m/s")
 
     def boundaries(self, tags, gdim):
         U = self.aeration
@@ -76,22 +91,6 @@ class Distributor(Orifice):
                     particle_exits=(), packing_open=())
 
 
-OUTLET_MODELS = {c.name: c for c in (Orifice, Closed, Distributor)}
-
-
-def _no_coeffs(name, coeffs):
-    if coeffs:
-        k = next(iter(coeffs))
-        raise ValueError(f"outlet.{k} = {coeffs[k]!r} is not a coefficient of outlet model "
-                         f"{name!r}")
-
-
-def make_outlet(case):
-    """The outlet model named by case.outlet.model, with its coefficients."""
-    name = case.outlet.model
-    if name not in OUTLET_MODELS:
-        raise ValueError(f"outlet.model = {name!r}; allowed: {', '.join(OUTLET_MODELS)}")
-    return OUTLET_MODELS[name](**case.outlet.coeffs)
 
 
 class Discharge:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fempic import compat
+from fempic.fem import compat
 
 TOL = 1e-12           # barycentric tolerance for "inside" (dimensionless)
 ARRIVED, HIT, PARTITION, LOST = 0, 1, 2, 3

@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from fempic import compat
-from fempic.locate import CellGeometry
+from fempic.fem import compat
+from fempic.fem.locate import CellGeometry
 
 EDGES = {2: np.array([(1, 2), (0, 2), (0, 1)]),
          3: np.array([(2, 3), (1, 3), (1, 2), (0, 3), (0, 2), (0, 1)])}
@@ -39,16 +39,15 @@ class Interpolator:
         V = u.function_space
         key = id(V)
         if key not in self._spaces:
-            el = V.ufl_element()
-            degree = el.degree()
-            family = el.family()
-            disc = "Discontinuous" in family or family == "DG"
+            family, degree, bs = compat.element_info(V)
+            disc = compat.is_discontinuous(family)
             ok = (degree in (1, 2) and not disc) or (degree == 0 and disc)
-            if not ok or V.element.needs_dof_transformations:
-                raise ValueError(f"Interpolator: element {el} not supported; allowed: "
-                                 "Lagrange degree 1 or 2, DG degree 0 (scalar or vector)")
+            if not ok or compat.needs_dof_transformations(V):
+                raise ValueError(f"Interpolator: element {family} {degree} not supported; "
+                                 "allowed: Lagrange degree 1 or 2, DG degree 0 (scalar or "
+                                 "vector)")
             dofs = compat.cell_dofs(V)[:self.cg.n_cells]
-            self._spaces[key] = (V, dofs, degree, V.dofmap.index_map_bs)
+            self._spaces[key] = (V, dofs, degree, bs)
         return self._spaces[key][1:]
 
     def _coefficients(self, u, cells):

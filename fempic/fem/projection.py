@@ -25,18 +25,27 @@ from dolfinx import fem
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from fempic import compat
-from fempic.locate import CellGeometry
+from fempic.fem import compat
+from fempic.fem.locate import CellGeometry
+from fempic.registry import Coefficient, Model, declare
+
+PROJECTION = declare("projection", "parcels -> mesh: the deposit of eps_p and the exchange "
+                     "terms onto P1", default="filtered",
+                     context=("mesh", "Q1", "depth", "cg", "petsc_options"))
 
 
-class Projector:
-    """Deposit parcel quantities onto the P1 space Q1 (see module docstring)."""
+class Projector(Model):
+    """Deposit parcel quantities onto the P1 space Q1 (see module docstring).
+
+    The family's models (``projection.model``) are this class with a fixed filter: "filtered"
+    (length = projection.length) and "lumped" (no filter)."""
 
     def __init__(self, mesh, Q1, depth=None, length=0.0, cg=None, rtol=1e-10,
                  petsc_options=None):
-        el = Q1.ufl_element()
-        if el.degree() != 1 or Q1.dofmap.index_map_bs != 1 or "Discontinuous" in el.family():
-            raise ValueError(f"Projector: Q1 = {el}; allowed: a scalar continuous P1 space")
+        family, degree, bs = compat.element_info(Q1)
+        if degree != 1 or bs != 1 or compat.is_discontinuous(family):
+            raise ValueError(f"Projector: Q1 = {family} {degree} (block size {bs}); allowed: a "
+                             "scalar continuous P1 space")
         gdim = mesh.geometry.dim
         if gdim == 2:
             if depth is None or not depth > 0:
@@ -123,8 +132,7 @@ class Projector:
     def vector_space(self, k):
         """The vector P1 space (k components) and the map scalar dof -> vector block."""
         if self._V1 is None or self._V1[0].dofmap.index_map_bs != k:
-            V1 = compat.vector_space(self.mesh, 1) if k == self.mesh.geometry.dim else \
-                fem.VectorFunctionSpace(self.mesh, ("CG", 1), dim=k)
+            V1 = compat.vector_space(self.mesh, 1, dim=k)
             perm = np.empty(self.n_local, dtype=np.int64)
             perm[self.dofs.ravel()] = compat.cell_dofs(V1)[:self.cg.n_cells].ravel()
             self._V1 = (V1, perm)
@@ -140,18 +148,10 @@ class Projector:
             diag.array[:] = self.m[:self.n_owned]
             A.setDiagonal(diag, addv=PETSc.InsertMode.ADD_VALUES)
             A.assemble()
-            ksp = PETSc.KSP().create(self.comm)
+            opts = {"ksp_type": "cg", "pc_type": "jacobi", "ksp_rtol": self.rtol,
+                    "ksp_atol": 1e-300, "ksp_max_it": 1000, **self.petsc_options}
+            ksp = compat.ksp(self.comm, f"fempic_filter_{id(self)}_", opts)
             ksp.setOperators(A)
-            ksp.setType("cg")
-            ksp.getPC().setType("jacobi")
-            ksp.setTolerances(rtol=self.rtol, atol=1e-300, max_it=1000)
-            ksp.setOptionsPrefix("fempic_filter_")
-            opts = PETSc.Options()
-            for key, val in self.petsc_options.items():
-                opts[f"fempic_filter_{key}"] = val
-            ksp.setFromOptions()
-            for key in self.petsc_options:             # the database is global: clean up
-                opts.delValue(f"fempic_filter_{key}")
             self._A, self._ksp = A, ksp
         return self._ksp
 
@@ -175,18 +175,23 @@ class Projector:
         return out
 
 
-PROJECTION_MODELS = {"filtered": Projector, "lumped": Projector}
+
+@PROJECTION.register("filtered")
+class FilteredProjection(Projector):
+    """The lumped-mass deposit smoothed by the conservative Helmholtz filter of length L."""
+
+    coefficients = (Coefficient("length", 0.005, "m", "filter length L (MP-PIC wants "
+                                "averaging volumes that hold many parcels)", lo=0.0,
+                                lo_open=True),)
+
+    def __init__(self, mesh, Q1, depth=None, cg=None, petsc_options=None, length=0.005):
+        super().__init__(mesh, Q1, depth=depth, length=length, cg=cg,
+                         petsc_options=petsc_options)
 
 
-def make_projector(case, mesh, Q1, cg=None):
-    """The case's projection: "filtered" (length = projection.length) or "lumped" (no filter).
+@PROJECTION.register("lumped")
+class LumpedProjection(Projector):
+    """The lumped-mass deposit alone (no filter)."""
 
-    2D meshes get depth = geometry.depth; PETSc options from [solver.filter]."""
-    name = case.projection.model
-    if name not in PROJECTION_MODELS:
-        raise ValueError(f"projection.model = {name!r}; allowed: {sorted(PROJECTION_MODELS)}")
-    length = case.projection.length if name == "filtered" else 0.0
-    depth = case.geometry.depth if mesh.geometry.dim == 2 else None
-    solver = getattr(case, "solver", None)
-    return Projector(mesh, Q1, depth=depth, length=length, cg=cg,
-                     petsc_options=getattr(solver, "filter", None))
+    def __init__(self, mesh, Q1, depth=None, cg=None, petsc_options=None):
+        super().__init__(mesh, Q1, depth=depth, length=0.0, cg=cg, petsc_options=petsc_options)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fempic import compat
+from fempic.fem import compat
 
 
 class FieldWriter:
@@ -25,8 +25,7 @@ class FieldWriter:
         self.file.write_mesh(mesh)
         self.functions = {}
         for name, f in functions.items():
-            space = f.function_space
-            if space.ufl_element().degree() != 1:
+            if compat.element_info(f.function_space)[1] != 1:
                 shape = f.ufl_shape
                 P1 = compat.vector_space(mesh, 1) if shape else compat.scalar_space(mesh, 1)
                 g = compat.dolfinx.fem.Function(P1)

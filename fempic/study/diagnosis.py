@@ -1,14 +1,14 @@
 r"""Simulation against measured data: synthetic measurements, the comparison, the diagnosis.
 
-`fempic synthesize` runs a case with named effects switched on (fempic.effects) and samples it
-as the rig's camera does (lateral profiles binned like PIV windows, fempic.observables), with
+`fempic synthesize` runs a case with named effects switched on (fempic.study.effects) and samples it
+as the rig's camera does (lateral profiles binned like PIV windows, fempic.observe.observables), with
 relative noise: a measured-data file whose truth is known.  `fempic compare` runs a case at the
 measured lines and reports how far it is from the data: Delta (eq. 13) per line and over all
 points, and the relative deviation of m_dot.  `fempic diagnose` names what the simulation gets
-wrong: every effect of fempic.effects that applies to the case is a candidate cause, each is
+wrong: every effect of fempic.study.effects that applies to the case is a candidate cause, each is
 fitted to part of the data, ranked, and the winner's gain is measured on the part the fit did
 not use.  Nothing in the time loop knows about any of this: they drive fempic.study's runs and
-read fempic.measured files.
+read fempic.observe.measured files.
 
 The diagnosis, step by step (``diagnose``):
 
@@ -51,11 +51,11 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from fempic import observables as obs
+from fempic.observe import observables as obs
 from fempic.case import CaseError, apply_overrides
-from fempic.effects import (EFFECTS, apply_effects, camera_sample, camera_view, case_value,
-                            split_effects)
-from fempic.measured import load_measured, write_measured
+from fempic.study.effects import (EFFECTS, apply_effects, camera_sample, camera_view, case_value,
+                                  split_effects)
+from fempic.observe.measured import load_measured, write_measured
 
 __all__ = ["apply_effects", "camera_sample", "compare", "diagnose", "profile_rows", "report_md",
            "synthesize_cmd", "compare_cmd", "diagnose_cmd"]
@@ -99,7 +99,7 @@ def _run(case, out=None):
 
 def profile_rows(out):
     """A run directory's profiles.csv as rows {y, x, vy, vx} (what camera_sample samples)."""
-    from fempic.measured import read_measured
+    from fempic.observe.measured import read_measured
     data = read_measured(out / "profiles.csv")
     c = data.columns
     return [dict(y=float(c["y"][i]), x=float(c["x"][i]), vy=float(c["vy"][i]),
@@ -123,8 +123,8 @@ def synthesize_cmd(args):
 
 def compare_cmd(args):
     """`fempic compare`: the case run at the measured lines, then compare.json and a plot."""
-    from fempic import plots
-    from fempic.output import write_json
+    from fempic.observe import plots
+    from fempic.observe.output import write_json
     meas = load_measured(args.measured, lines_y=args.case.observe.lines_y,
                          bin_width=args.case.observe.bin_width, offset=args.piv_offset,
                          scale=args.piv_scale, flip_y=args.piv_flip_y)
@@ -338,7 +338,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     dir) -> run_summary (fempic.study.runner); names: the candidates to try (default all that
     apply); refine: how many solver candidates are refined; max_runs: runs per refined
     candidate beyond its probe.  Returns the diagnosis.json dict (interfaces.md)."""
-    from fempic import study
+    from fempic.study import runner as runs
     for what, v in (("--refine", refine), ("--max-runs", max_runs)):
         if not isinstance(v, int) or v < 0:
             raise CaseError(f"{what} {v!r}: must be a whole number >= 0")
@@ -347,7 +347,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         if unknown:
             raise CaseError(f"--candidates {','.join(unknown)}: unknown; allowed: "
                             f"{', '.join(EFFECTS)}")
-    run = run or study.runner(reuse=True)
+    run = run or runs.runner(reuse=True)
     if MPI.COMM_WORLD.rank != 0:
         log = lambda s: None                # noqa: E731  (one rank reports)
     out = Path(out)
@@ -370,13 +370,13 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         q1 = EFFECTS[n].probe(q0)
         probes[n] = q1
         jobs.append((apply_effects(case, {n: q1}), runs_dir / f"{n}={q1:.6g}"))
-    todo = [j for j in jobs if study.cached(*j) is None]      # earlier runs are reused
+    todo = [j for j in jobs if runs.cached(*j) is None]      # earlier runs are reused
     if MPI.COMM_WORLD.size == 1:
-        study.run_many(todo, log=log)       # worker processes, as many at once as cores
+        runs.run_many(todo, log=log)       # worker processes, as many at once as cores
     else:
         for c, d in todo:                   # under mpirun: one after the other on all ranks
             run(c, d)
-    sums = [MPI.COMM_WORLD.bcast(study.cached(c, d) if MPI.COMM_WORLD.rank == 0 else None)
+    sums = [MPI.COMM_WORLD.bcast(runs.cached(c, d) if MPI.COMM_WORLD.rank == 0 else None)
             for c, d in jobs]
     profs = [profiles_of(d) for _, d in jobs]
     models = [Model(sample(pr, pts), r["m_dot"]) for pr, r in zip(profs, sums)]
@@ -429,7 +429,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         return _refine(n, results[n], case, pts, metric, runs_dir, run, max_runs, log)
     if MPI.COMM_WORLD.size == 1:        # serial: the candidates' runs side by side (threads)
         from concurrent.futures import ThreadPoolExecutor
-        with ThreadPoolExecutor(max_workers=study.workers_for(len(order))) as pool:
+        with ThreadPoolExecutor(max_workers=runs.workers_for(len(order))) as pool:
             refined = list(pool.map(one, order))
     else:
         refined = [one(n) for n in order]
@@ -567,13 +567,14 @@ def report_md(rep, case_path):
 
 def diagnose_cmd(args):
     """`fempic diagnose`: diagnosis.json, diagnosis.md, diagnosis.png, candidates.png."""
-    from fempic import plots, study
-    from fempic.output import write_json
+    from fempic.observe import plots
+    from fempic.study import runner as runs
+    from fempic.observe.output import write_json
     meas = load_measured(args.measured, lines_y=args.case.observe.lines_y,
                          bin_width=args.case.observe.bin_width, offset=args.piv_offset,
                          scale=args.piv_scale, flip_y=args.piv_flip_y)
     args.out.mkdir(parents=True, exist_ok=True)
-    rep = diagnose(args.case, meas, args.out, run=study.runner(reuse=True),
+    rep = diagnose(args.case, meas, args.out, run=runs.runner(reuse=True),
                    names=args.candidates, hold_out=args.hold_out, refine=args.refine,
                    max_runs=args.max_runs, runs_dir=args.runs)
     models = rep.pop("_models")

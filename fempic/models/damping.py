@@ -24,37 +24,34 @@ the spread v - v_bar decays by exactly exp(-dt / tau_D) per step.
 from __future__ import annotations
 
 import math
-from typing import Dict, Mapping
 
 import numpy as np
 
-from fempic.registry import register_in
+from fempic.registry import Coefficient, Model, declare
 
-__all__ = ["DAMPING_MODELS", "NoDamping", "Relaxation", "make_damping"]
+__all__ = ["DAMPING", "NoDamping", "Relaxation"]
 
-DAMPING_MODELS: Dict[str, type] = {}
-
-
-def _register(name):
-    return register_in(DAMPING_MODELS, name)
+DAMPING = declare("damping", "collision damping (eq. 3's right-hand side)",
+                  default="relaxation", context=("eps_cp", "d"))
 
 
-@_register("none")
-class NoDamping:
-    """No collision damping: ``apply`` returns the velocities unchanged (a copy)."""
+@DAMPING.register("none")
+class NoDamping(Model):
+    """No collision damping: ``apply`` returns the velocities unchanged (a copy).
+
+    Context (every damping model): eps_cp (particles.eps_cp) and d (particles.diameter)."""
 
     active = False
-    defaults: dict = {}
 
-    def __init__(self):
+    def __init__(self, eps_cp=None, d=None):
         pass
 
     def apply(self, v, v_bar, dt, eps_p=None, u_sqr=None, d=None):
         return np.array(v, dtype=float, copy=True)
 
 
-@_register("relaxation")
-class Relaxation:
+@DAMPING.register("relaxation")
+class Relaxation(Model):
     r"""Relaxation of parcel velocities towards the local mass-averaged velocity (eq. 3 RHS).
 
         v_new = v_bar + (v - v_bar) exp(-dt / tau_D)
@@ -69,19 +66,17 @@ class Relaxation:
     """
 
     active = True
-    #: coefficients a case file's [damping] table may set (discovered by fempic.case)
-    defaults = {"e": 0.9}
+    coefficients = (
+        Coefficient("tau_D", None, "s", "collision damping time of the parcel velocity "
+                    "towards the local mean particle velocity (eq 3's (f_D - f)/tau_D); "
+                    "omitted: estimated per parcel", lo=0.0, lo_open=True),
+        Coefficient("e", 0.9, "-", "particle-particle restitution coefficient in the "
+                    "estimated tau_D", lo=0.0, hi=1.0))
 
     def __init__(self, tau_D=None, e=0.9, eps_cp=None, d=None):
-        if tau_D is not None:
-            tau_D = _positive("damping.tau_D", tau_D)
-        self.tau_D = tau_D
-        try:
-            self.e = float(e)
-        except (TypeError, ValueError):
-            raise ValueError(f"damping.e = {e!r} must be a number in [0, 1]") from None
-        if not 0.0 <= self.e <= 1.0:
-            raise ValueError(f"damping.e = {e!r} is out of range; allowed: [0, 1]")
+        c = self.all_coefficients()
+        self.tau_D = None if tau_D is None else c["tau_D"].check("damping.tau_D", tau_D)
+        self.e = c["e"].check("damping.e", e)
         self.eps_cp = None if eps_cp is None else _positive("particles.eps_cp", eps_cp)
         if self.eps_cp is not None and self.eps_cp >= 1.0:
             raise ValueError(f"particles.eps_cp = {eps_cp!r} must be < 1")
@@ -154,41 +149,3 @@ def _positive(key, value):
         raise ValueError(f"{key} = {value!r} is out of range; allowed: > 0")
     return v
 
-
-def make_damping(name, **coeffs):
-    """Build the damping model ``name`` (the case file's ``damping.model``).
-
-    ``name`` may also be the ``[damping]`` table as a mapping with a ``model`` key, or a whole
-    case (an object with ``damping.model``, ``damping.coeffs`` and ``particles.eps_cp``,
-    ``particles.diameter``, which the relaxation model's collision-time estimate uses).  Unknown
-    names or coefficients raise ValueError naming the key, the value and what is allowed.
-    """
-    extra = {}
-    if isinstance(name, Mapping):
-        table = dict(name)
-        name = table.pop("model", None)
-        table.update(coeffs)
-        coeffs = table
-    elif not isinstance(name, str) and hasattr(name, "damping"):
-        case = name
-        name = case.damping.model
-        table = dict(getattr(case.damping, "coeffs", None) or {})
-        table.update(coeffs)
-        coeffs = table
-        par = getattr(case, "particles", None)
-        if par is not None:
-            extra = {"eps_cp": par.eps_cp, "d": par.diameter}
-    if not isinstance(name, str) or name not in DAMPING_MODELS:
-        raise ValueError(f"damping.model = {name!r} is not a damping model; "
-                         f"allowed: {', '.join(sorted(DAMPING_MODELS))}")
-    cls = DAMPING_MODELS[name]
-    import inspect
-    allowed = [p for p in inspect.signature(cls.__init__).parameters if p != "self"]
-    for key in coeffs:
-        if key not in allowed:
-            raise ValueError(f"damping.{key} = {coeffs[key]!r} is not a coefficient of damping "
-                             f"model {name!r}; allowed: {', '.join(allowed) or '(none)'}")
-    for key, val in extra.items():
-        if key in allowed and key not in coeffs:
-            coeffs[key] = val
-    return cls(**coeffs)

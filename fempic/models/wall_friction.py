@@ -20,7 +20,7 @@ saturates at rho_p eps_p g D / (2 mu_w K) at depth (``janssen_stress``).
 
 Coulomb friction is rate independent and can hold a parcel still.  It is integrated over the
 step exactly for a_w frozen (dv/dt = -a_w v / |v|), together with the implicit drag factor
-1 / (1 + D_p dt) that the packing correction also carries (fempic.stress):
+1 / (1 + D_p dt) that the packing correction also carries (fempic.models.stress):
 
     v' = v (1 - s / |v|)   if |v| > s,      v' = 0 otherwise (the parcel sticks),
     s  = a_w dt / (1 + D_p dt).                                                  (F2)
@@ -37,11 +37,23 @@ import math
 
 import numpy as np
 
-__all__ = ["SideWallFriction", "make_side_wall_friction", "janssen_stress"]
+from fempic.registry import Coefficient
+
+__all__ = ["SideWallFriction", "janssen_stress"]
 
 
 class SideWallFriction:
-    """Coulomb friction against the two walls of a quasi-2D gap of depth D (eqs F1, F2)."""
+    """Coulomb friction against the two walls of a quasi-2D gap of depth D (eqs F1, F2).
+
+    Its coefficients are keys of the case's ``[walls]`` section (the wall model,
+    fempic.particles.walls, declares them and builds this)."""
+
+    coefficients = (
+        Coefficient("mu_w", 0.0, "-", "Coulomb friction coefficient of the particles against "
+                    "the front/back walls of the quasi-2D channel (side_wall_friction, eq. F1); "
+                    "0 = off", lo=0.0),
+        Coefficient("janssen_k", 1.0, "-", "ratio of the wall-normal stress on the front/back "
+                    "walls to tau_p (1: eq 9's stress is isotropic)", lo=0.0))
 
     def __init__(self, mu_w, depth, janssen_k=1.0):
         for key, val in (("walls.mu_w", mu_w), ("walls.janssen_k", janssen_k)):
@@ -73,13 +85,3 @@ def janssen_stress(rho_p, eps_p, g, depth, mu_w, janssen_k=1.0):
     tau_inf = rho_p eps_p g D / (2 mu_w K) (Pa): (F1) with a_w = g."""
     return rho_p * eps_p * g * depth / (2.0 * mu_w * janssen_k)
 
-
-def make_side_wall_friction(case):
-    """The case's side-wall friction (walls.mu_w, walls.janssen_k), or None when off.  A 3D
-    case with mu_w > 0 never gets here: fempic.case refuses it at load."""
-    coeffs = case.walls.coeffs
-    mu_w = coeffs.get("mu_w", 0.0)
-    if not mu_w:
-        return None
-    fr = SideWallFriction(mu_w, case.geometry.depth, coeffs.get("janssen_k", 1.0))
-    return fr if fr.active else None

@@ -1,6 +1,6 @@
 """Moving parcels between MPI ranks after a push.
 
-Each rank owns the parcels in its owned cells.  After the wall step (`fempic.walls`) a parcel
+Each rank owns the parcels in its owned cells.  After the wall step (`fempic.particles.walls`) a parcel
 may (a) end in a ghost cell: it goes to that cell's owner, which knows the cell by its global
 index; (b) have left this rank's cells through a facet shared with another rank: it goes to that
 rank with the point x_from where it crossed and the global index of the cell across, and the
@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 from mpi4py import MPI
 
-from fempic.locate import Locator
-from fempic.walls import WallResult
+from fempic.fem.locate import Locator
+from fempic.particles.walls import WallResult
 
 
 @dataclass

@@ -1,0 +1,190 @@
+"""Running cases for a study: one run, many runs side by side, and reuse of runs already made.
+
+How the runs are executed (`run_many`, `runner`): serially launched (one MPI process), the runs
+go to min(os.cpu_count(), n) worker processes at a time, each a fresh `python` process with its
+own MPI singleton (MPI.COMM_WORLD of size 1, so MPI is never forked); under `mpirun -n N` they
+run one after the other in this process on all N ranks.  Each run directory keeps the record
+`cached` reads (case.toml and study_run.json), so a study that is interrupted or extended does
+not repeat work.
+
+`run_summary` takes plain dicts (a run's summary.json) so it is tested without running anything.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from fempic.case import Case, case_to_toml
+
+__all__ = ["run_summary", "read_profile", "run_one", "run_many", "runner", "cached",
+           "workers_for", "write_csv", "label", "mid_line"]
+
+
+
+def mid_line(case: Case) -> float:
+    """The profile line nearest the obstacle's centre (the line k and S_v are measured on)."""
+    return float(min(case.observe.lines_y, key=lambda y: abs(y - case.obstacle.center_y)))
+
+
+def read_profile(run_dir, y) -> tuple[np.ndarray, np.ndarray]:
+    """(x, vy) of line y from a run directory's profiles.csv."""
+    from fempic.observe.measured import read_measured
+    data = read_measured(Path(run_dir) / "profiles.csv")
+    sel = np.abs(data.y - y) < 1e-9
+    if not sel.any():
+        raise ValueError(f"{run_dir}/profiles.csv: no line at y = {y} m "
+                         f"(lines {sorted(set(np.round(data.y, 9)))})")
+    order = np.argsort(data.x[sel])
+    return data.x[sel][order], data.vy[sel][order]
+
+
+def run_summary(summary: Mapping[str, Any], profile=None, run_dir=None) -> dict:
+    """The figures a study needs from one run's summary dict (summary.json of fempic.run).
+
+    Returns {m_dot, m_dot_err, k, v_peak, v_far, stagnant_area, stagnant_height, cap_v_frac
+    (the cap's slowest rim cell / v_far), slip_width,
+    separation_area, separation_length, quasi_steady, t_start, lost_kg, parcels, wall_time_s,
+    run_dir, profile_x, profile_vy}; a missing zone gives NaN.
+    """
+    kd = summary.get("k_detail") or {}
+    z = summary.get("zones") or {}
+    st, sl, se = (z.get(n) or {} for n in ("stagnant", "slip_shear", "separation"))
+    qs = summary.get("quasi_steady") or {}
+    nan = float("nan")
+    num = lambda v: nan if v is None else float(v)                   # noqa: E731
+    x, vy = profile if profile is not None else ([], [])
+    return dict(
+        m_dot=num(summary.get("mass_flux")), m_dot_err=num(summary.get("mass_flux_err")),
+        k=num(summary.get("k")), v_peak=num(kd.get("v_peak")), v_far=num(kd.get("v_far")),
+        stagnant_area=num(st.get("area")), stagnant_height=num(st.get("height")),
+        cap_v_frac=num(st.get("v_min_frac")), slip_width=num(sl.get("width")),
+        separation_area=num(se.get("area")),
+        separation_length=num(se.get("length")), quasi_steady=bool(qs.get("reached", False)),
+        t_start=num(qs.get("t_start_used")),
+        lost_kg=num((summary.get("mass_balance") or {}).get("lost")),
+        parcels=int(summary.get("parcels", 0) or 0), wall_time_s=num(summary.get("wall_time_s")),
+        run_dir=None if run_dir is None else str(run_dir),
+        profile_x=[float(a) for a in x], profile_vy=[float(a) for a in vy])
+
+
+def run_one(case: Case, run_dir, comm=None, progress=False) -> dict:
+    """Run `case` in this process (fempic.run.run_case, no XDMF fields) -> run_summary(...);
+    the run directory keeps the record `cached` reads: case.toml and study_run.json."""
+    from mpi4py import MPI
+    from fempic.run import run_case
+    comm = MPI.COMM_WORLD if comm is None else comm
+    summary = run_case(case, run_dir, comm=comm, progress=progress, write_fields=False)
+    out = None
+    if comm.rank == 0:
+        out = run_summary(summary, read_profile(run_dir, mid_line(case)), run_dir)
+        Path(run_dir, "case.toml").write_text(case_to_toml(case))
+        Path(run_dir, "study_run.json").write_text(json.dumps(out, allow_nan=True))
+    return comm.bcast(out, root=0)
+
+
+def _run_file(toml_path, run_dir):
+    """Worker-process entry: run the case file `toml_path` into run_dir (MPI singleton)."""
+    from fempic.case import load_case
+    run_one(load_case(toml_path), run_dir)
+
+
+def _run_subprocess(case: Case, run_dir: Path) -> dict:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    toml = run_dir / "case.toml"
+    toml.write_text(case_to_toml(case))
+    log = run_dir / "run.log"
+    code = ("import sys; from fempic.study.runner import _run_file; _run_file(sys.argv[1], sys.argv[2])")
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith(("OMPI_COMM_WORLD", "PMIX_", "OMPI_MCA_ess"))}
+    with open(log, "w") as f:
+        rc = subprocess.run([sys.executable, "-c", code, str(toml), str(run_dir)], stdout=f,
+                            stderr=subprocess.STDOUT, env=env).returncode
+    if rc != 0:
+        tail = log.read_text(errors="replace").splitlines()[-15:]
+        raise RuntimeError(f"run in {run_dir} failed (exit {rc}); end of {log}:\n"
+                           + "\n".join(tail))
+    return json.loads((run_dir / "study_run.json").read_text())
+
+
+def workers_for(n_runs: int, comm_size: int = 1) -> int:
+    """Parallel runs: min(cpu count, n) serially launched (env FEMPIC_WORKERS caps it), 1 under
+    mpirun (the runs then use all ranks one after the other)."""
+    if comm_size > 1 or n_runs <= 1:
+        return 1
+    cap = int(os.environ.get("FEMPIC_WORKERS", "0") or 0) or (os.cpu_count() or 1)
+    return max(1, min(cap, n_runs))
+
+
+def run_many(jobs: Sequence[tuple[Case, Path]], comm=None, log: Callable[[str], None] = print
+             ) -> list[dict]:
+    """Run each (case, run_dir); results in the order given (see the module docstring)."""
+    from mpi4py import MPI
+    comm = MPI.COMM_WORLD if comm is None else comm
+    n = workers_for(len(jobs), comm.size)
+    if n == 1:              # under mpirun, or a single run / core: here, one after the other
+        out = []
+        for case, d in jobs:
+            if comm.rank == 0:
+                log(f"run {d} on {comm.size} rank(s)")
+            out.append(run_one(case, d, comm))
+        return out
+    log(f"{len(jobs)} runs, {n} at a time (worker processes)")
+
+    def one(job):
+        res = _run_subprocess(job[0], Path(job[1]))
+        log(f"  done {job[1]}: m_dot = {res['m_dot']:.4g} kg/(m^2 s), k = {res['k']:.3g}")
+        return res
+    with ThreadPoolExecutor(max_workers=n) as pool:
+        return list(pool.map(one, jobs))
+
+
+def cached(case: Case, run_dir) -> dict | None:
+    """The run_summary of an earlier run in run_dir of exactly this case (its case.toml is
+    case_to_toml(case) and study_run.json exists), else None."""
+    d = Path(run_dir)
+    try:
+        same = (d / "case.toml").read_text() == case_to_toml(case)
+        return json.loads((d / "study_run.json").read_text()) if same else None
+    except (OSError, ValueError):
+        return None
+
+
+def runner(comm=None, reuse=False) -> Callable[[Case, Path], dict]:
+    """run(case, run_dir) -> run_summary: in a worker process when launched serially (so several
+    can run at once from threads), here on all ranks under mpirun.  reuse=True returns an
+    earlier run of the same case in the same directory (`cached`) instead of running it."""
+    from mpi4py import MPI
+    comm = MPI.COMM_WORLD if comm is None else comm
+
+    def run(case, d):
+        d = Path(d)
+        if reuse:
+            hit = comm.bcast(cached(case, d) if comm.rank == 0 else None, root=0)
+            if hit is not None:
+                return hit
+        return run_one(case, d, comm) if comm.size > 1 else _run_subprocess(case, d)
+    return run
+
+
+def label(param: str, value) -> str:
+    """The run directory name of one value: ``p_s=8``."""
+    v = f"{value:g}" if isinstance(value, (int, float)) and not isinstance(value, bool) else value
+    return f"{param.split('.')[-1]}={v}"
+
+
+def write_csv(path, rows: Sequence[Mapping]):
+    if not rows:
+        raise ValueError(f"{path}: no rows to write")
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
+        w.writeheader()
+        w.writerows(rows)
+    return str(path)
