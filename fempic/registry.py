@@ -109,20 +109,19 @@ class Coefficient:
             if not _is_number(value):
                 raise CaseError(f"{key} = {format_value(value)}: must be a number{unit}")
             value = float(value)
-        elif self.kind == "int":
-            if not isinstance(value, int) or isinstance(value, bool):
-                raise CaseError(f"{key} = {format_value(value)}: must be an integer"
-                                + (f" ({' or '.join(map(str, choices))})" if choices else ""))
+        elif self.kind in ("int", "str"):
+            is_str = self.kind == "str"
+            ok = isinstance(value, str) if is_str else (isinstance(value, int)
+                                                        and not isinstance(value, bool))
+            names = [str(c) for c in choices or ()]
+            if not ok:
+                hint = (f" (one of {', '.join(names)})" if is_str else
+                        f" ({' or '.join(names)})") if names else ""
+                raise CaseError(f"{key} = {format_value(value)}: must be "
+                                f"{'a string' if is_str else 'an integer'}{hint}")
             if choices and value not in choices:
                 raise CaseError(f"{key} = {format_value(value)}: must be one of "
-                                f"{', '.join(map(str, choices))}")
-        elif self.kind == "str":
-            if not isinstance(value, str):
-                raise CaseError(f"{key} = {format_value(value)}: must be a string"
-                                + (f" (one of {', '.join(choices)})" if choices else ""))
-            if choices and value not in choices:
-                raise CaseError(f"{key} = {format_value(value)}: must be one of "
-                                f"{', '.join(choices)}")
+                                f"{', '.join(names)}")
         elif self.kind == "bool":
             if not isinstance(value, bool):
                 raise CaseError(f"{key} = {format_value(value)}: must be true or false")

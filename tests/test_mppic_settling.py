@@ -82,7 +82,7 @@ def test_settled_bed_is_still(settled):
     # keeps is the one it moved with, fempic.simulation)
     assert settled["speed"].mean() < 1e-3
     # no coherent sinking hidden in the speeds: the mean v_y of a still bed is ~0 (measured
-    # +0.01 mm/s without damping; before the fix the stored v_y was -5.8 mm/s while the bed
-    # did not move)
+    # +0.01 mm/s without damping; a packing correction that moves the positions by more than
+    # the velocity it stores leaves a still bed with a stored v_y of -5.8 mm/s)
     vy = settled["vy"]
     assert abs(vy) < 0.2e-3

@@ -154,3 +154,21 @@ def test_filter_solver_options_apply_to_their_projector_only():
     assert results[1] == "gamg" and results[3] == "jacobi"
     # the same filtered field whichever preconditioner (CG rtol 1e-10)
     assert np.abs(results[0].x.array - results[2].x.array).max() < 1e-8 * results[2].x.array.max()
+
+
+def test_case_filter_options_reach_the_simulation_projector():
+    """[solver.filter] of a case file reaches the KSP of the simulation's projection (the
+    Helmholtz filter), and the filter it then solves still conserves the deposited volume: the
+    integral of the filtered eps_p is the parcels' total volume over the depth (the filter's
+    M_L + L^2 K keeps sum_i m_i q_i; CG rtol 1e-12 here, so 1e-9 relative)."""
+    from fempic.case import load_case
+    from fempic.simulation import Simulation
+    case = load_case("demos/cases/cylinder_small.toml",
+                     ["mesh.size=0.004", "solver.filter.ksp_type=minres",
+                      "solver.filter.pc_type=none", "solver.filter.ksp_rtol=1e-12"])
+    sim = Simulation(case, COMM)
+    ksp = sim.proj._ksp
+    assert ksp.getType() == "minres" and ksp.getPC().getType() == "none"
+    assert ksp.getTolerances()[0] == 1e-12
+    volume = sim.parcels.volume().sum() / case.geometry.depth
+    assert sim.proj.integral(sim.eps_p) == pytest.approx(volume, rel=1e-9)

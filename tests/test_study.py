@@ -182,8 +182,8 @@ def test_sub_filter_excess_takes_the_clump_apart(eps_cp_pair):
     ~14 parcels per node (half on walls) takes single frames' maxima over ~1000 nodes to
     0.8-1.3 (the paper's model: mean 1.16, measured).  Without packing.eps_sub, parcels the
     Coulomb stress stops on the rough cylinder pile up at single nodes while the 4 mm-filtered
-    field stays at 0.65: the monitor climbs over the run to 3.9 (measured mean 3.88; 2.63 when
-    the friction acted before the packing), the control that shows the test can fail; with
+    field stays at 0.65: the monitor climbs over the run to 3.9 (measured mean 3.88), the
+    control that shows the test can fail; with
     eps_sub = 0.8 it stays at noise level (measured 0.99 in this fixture; 1.02, seeds 1 and 2
     with mu_wall 0.35)."""
     (_, clump), (_, fixed) = eps_cp_pair["coulomb_filtered_only"], eps_cp_pair["coulomb"]
@@ -200,12 +200,11 @@ def test_coulomb_stress_brings_the_cap_near_rest(eps_cp_pair):
     case, seed and window): the beads' rate-independent Coulomb yield (frictional.model =
     coulomb, phi_f = 25 deg, rough obstacle, packing.eps_sub = 0.8), applied after the packing
     (fempic.simulation, step 6), slows the cap on the cylinder, the slowest field cell on its
-    top, from 55 % of v_far to 7-10 % (measured: this fixture 0.070, k 0.958, m_dot 72.3,
-    since session 8's ALG2 stopping rule; 0.098, k 0.954 before it;
+    top, from 55 % of v_far to 7-10 % (measured: this fixture 0.070, k 0.958, m_dot 72.3;
     probes of the same case averaging from 0.25 s, seeds 1 and 2: 0.086 and 0.070, k 0.954
     and 0.968), and a separation zone appears below.  The bound, 0.3 x the control (0.164), lies
-    above the slowest cap any earlier form of the extension reached without a lump (0.194:
-    the friction before the packing, which the packing's isotropic correction undid, 19-25 %).
+    above what the friction reaches when it acts before the packing, whose isotropic correction
+    undoes it (0.194; the cap then circulates at 19-25 %).
     What it costs: the bed moves as a plug and the slip-shear peak goes (k 0.95-0.98; see
     test_three_zones_around_the_cylinder).  docs/paper-comparison.md."""
     (_, s0), (_, s1) = eps_cp_pair[0.60], eps_cp_pair["coulomb"]

@@ -29,6 +29,11 @@ def _spec(default, unit: str = "-", doc: str = "", kind: str = "float", **rule):
         "", default, unit=unit, doc=doc, kind=kind, **rule)})
 
 
+def _positive(default, unit: str, doc: str):
+    """A field that must be > 0 (a length, a time, a density)."""
+    return _spec(default, unit, doc, lo=0, lo_open=True)
+
+
 def spec_of(f: dataclasses.Field) -> Coefficient:
     """The Coefficient declared for a plain section's field."""
     return f.metadata["spec"]
@@ -39,13 +44,11 @@ class Geometry:
     """The rig: quasi-2D channel with a feed section on top and a discharge section below."""
     dim: int = _spec(2, kind="int", choices=(2, 3),
                      doc="2: the x-y plane (depth as a thickness); 3: the gap extruded over z")
-    width: float = _spec(0.160, "m", "channel width (x)", lo=0, lo_open=True)
-    height: float = _spec(0.400, "m", "channel height, y = 0..height", lo=0, lo_open=True)
-    depth: float = _spec(0.015, "m", "quasi-2D gap (z)", lo=0, lo_open=True)
-    feed_height: float = _spec(0.040, "m", "silo feed section above the channel", lo=0,
-                               lo_open=True)
-    outlet_height: float = _spec(0.040, "m", "discharge section below y = 0", lo=0,
-                                 lo_open=True)
+    width: float = _positive(0.160, "m", "channel width (x)")
+    height: float = _positive(0.400, "m", "channel height, y = 0..height")
+    depth: float = _positive(0.015, "m", "quasi-2D gap (z)")
+    feed_height: float = _positive(0.040, "m", "silo feed section above the channel")
+    outlet_height: float = _positive(0.040, "m", "discharge section below y = 0")
 
 
 @dataclass(frozen=True)
@@ -53,49 +56,43 @@ class Obstacle:
     """The obstacle in the channel's centre line; it spans the depth in 3D."""
     shape: str = _spec("cylinder", kind="str", choices=("cylinder", "plate", "cube", "none"),
                        doc="cylinder | plate | cube | none")
-    size: float = _spec(0.020, "m", "L: cylinder diameter, plate width (across the flow), "
-                                    "cube side", lo=0, lo_open=True)
+    size: float = _positive(0.020, "m", "L: cylinder diameter, plate width (across the flow), "
+                                        "cube side")
     center_y: float = _spec(0.200, "m", "height of the obstacle centre")
-    thickness: float = _spec(0.004, "m", "plate thickness along the flow (plate only)", lo=0,
-                             lo_open=True)
+    thickness: float = _positive(0.004, "m", "plate thickness along the flow (plate only)")
 
 
 @dataclass(frozen=True)
 class Mesh:
-    size: float = _spec(0.00333, "m", "target element size away from the obstacle", lo=0,
-                        lo_open=True)
-    size_obstacle: float = _spec(0.0015, "m", "element size at the obstacle", lo=0,
-                                 lo_open=True)
+    size: float = _positive(0.00333, "m", "target element size away from the obstacle")
+    size_obstacle: float = _positive(0.0015, "m", "element size at the obstacle")
 
 
 @dataclass(frozen=True)
 class Particles:
-    diameter: float = _spec(106.7e-6, "m", "d50", lo=0, lo_open=True)
-    density: float = _spec(2474.0, "kg/m^3", "rho_p", lo=0, lo_open=True)
+    diameter: float = _positive(106.7e-6, "m", "d50")
+    density: float = _positive(2474.0, "kg/m^3", "rho_p")
     eps_cp: float = _spec(0.60, "-", "close-pack particle volume fraction", lo=0, hi=1,
                           lo_open=True, hi_open=True)
-    per_parcel: float = _spec(9007.0, "-", "real particles per computational parcel", lo=0,
-                              lo_open=True)
-    eps_init: float = _spec(0.55, "-", "initial (lattice) fill, 0 < eps_init < eps_cp", lo=0,
-                            lo_open=True)
-    eps_feed: float = _spec(0.55, "-", "fraction the silo keeps in the feed section, < eps_cp",
-                            lo=0, lo_open=True)
+    per_parcel: float = _positive(9007.0, "-", "real particles per computational parcel")
+    eps_init: float = _positive(0.55, "-", "initial (lattice) fill, 0 < eps_init < eps_cp")
+    eps_feed: float = _positive(0.55, "-", "fraction the silo keeps in the feed section, "
+                                           "< eps_cp")
     seed: int = _spec(1, kind="int", lo=0, doc="random seed (initial jitter, feed positions)")
 
 
 @dataclass(frozen=True)
 class Gas:
-    density: float = _spec(1.2, "kg/m^3", "rho_g", lo=0, lo_open=True)
-    viscosity: float = _spec(1.8e-5, "Pa s", "mu_g", lo=0, lo_open=True)
+    density: float = _positive(1.2, "kg/m^3", "rho_g")
+    viscosity: float = _positive(1.8e-5, "Pa s", "mu_g")
 
 
 @dataclass(frozen=True)
 class Time:
-    dt: float = _spec(5.0e-4, "s", "time step, < end", lo=0, lo_open=True)
-    end: float = _spec(6.0, "s", "simulated time", lo=0, lo_open=True)
-    sample_window: float = _spec(1.0, "s", "final window averaged for the observables (the "
-                                           "whole run when longer than end)", lo=0,
-                                 lo_open=True)
+    dt: float = _positive(5.0e-4, "s", "time step, < end")
+    end: float = _positive(6.0, "s", "simulated time")
+    sample_window: float = _positive(1.0, "s", "final window averaged for the observables "
+                                               "(the whole run when longer than end)")
 
 
 @dataclass(frozen=True)
@@ -103,11 +100,10 @@ class Observe:
     lines_y: tuple = _spec((0.200, 0.220, 0.180, 0.350), "m",
                            "heights of the lateral profile lines, 0 <= y <= height (default: "
                            "obstacle mid-height, +-L, and one far above)", kind="floats")
-    bin_width: float = _spec(0.005, "m", "lateral bin (a PIV interrogation window), <= width",
-                             lo=0, lo_open=True)
-    sample_interval: float = _spec(0.001, "s", "time between camera frames sampled for the "
-                                               "profiles (the rig's camera: 1000 fps)", lo=0,
-                                   lo_open=True)
+    bin_width: float = _positive(0.005, "m", "lateral bin (a PIV interrogation window), "
+                                             "<= width")
+    sample_interval: float = _positive(0.001, "s", "time between camera frames sampled for "
+                                                   "the profiles (the rig's camera: 1000 fps)")
     field_cell: float = _spec(0.0, "m", "cell of the time-averaged field the zones are "
                                         "measured on (the rig's PIV: 8 px windows, about 1 mm),"
                                         " <= width; 0: max(bin_width, mesh.size)", lo=0)
@@ -115,7 +111,7 @@ class Observe:
 
 @dataclass(frozen=True)
 class Output:
-    every: float = _spec(0.1, "s", "time between field snapshots", lo=0, lo_open=True)
+    every: float = _positive(0.1, "s", "time between field snapshots")
 
 
 SOLVER_BLOCKS = ("momentum", "pressure", "correction", "packing", "filter", "frictional")
