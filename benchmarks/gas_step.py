@@ -1,15 +1,15 @@
 """Gas-phase cost: wall time per GasSolver step and per linear solve, dense regime.
 
 The mesh is the paper's 2D channel (fempic.fem.geometry.create_domain of the case, default
-demos/cases/cylinder.toml) at each --sizes value of mesh.size.  The gas sees a dense bed:
-eps_p = 0.55 (eps_g = 0.45) with 5 % cell-to-cell noise, beta from the Ergun branch (eq. 7) at a
-slip of 2 cm/s, f_p = beta (v_g^n - v_p) with v_p = (0, -2 cm/s) (particles flowing down); the
-noise is redrawn every step so that every eps_g-dependent matrix really changes.  Pressure 0 on
-the inlet and the outlet, no-slip on the walls and the obstacle, gravity off (gauge pressure, as
-in fempic.simulation).  The first step (preconditioner set-up from scratch) is not timed.
+demos/cases/cylinder.toml) at each --sizes value of mesh.size; the gas solver is the coupled
+step's (fempic.simulation.coupled_gas_solver: the case's boundaries and [solver] options).  The
+gas sees a dense bed: eps_p = 0.55 (eps_g = 0.45) with 5 % node-to-node noise, beta from the
+Ergun branch (eq. 7) at a slip of 2 cm/s, f_p = beta v_p and j_p = eps_p v_p with v_p = (0, -2
+cm/s) (particles flowing down); the noise is redrawn every step so that every eps_g-dependent
+matrix really changes.  The first step (preconditioner set-up from scratch) is not timed.
 
     python benchmarks/gas_step.py [--case CASE.toml] [--sizes 0.00333 0.002] [--steps 10]
-                                  [--ranks 1 2]
+                                  [--ranks 1 2] [--set solver.momentum.pc_type=ilu ...]
 
 For --ranks 2 the script re-launches itself under `mpirun -n 2` and collects that run's JSON.
 Prints a table, then one JSON object on the last line: the first configuration's figures at top
@@ -34,8 +34,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from fempic.case import load_case  # noqa: E402
-from fempic.gas import GasSolver  # noqa: E402
 from fempic.fem.geometry import TAGS, create_domain  # noqa: E402
+from fempic.registry import family  # noqa: E402
+from fempic.simulation import coupled_gas_solver  # noqa: E402
 
 EPS_P, SLIP = 0.55, 0.02
 
@@ -49,38 +50,33 @@ def ergun_beta(case, slip):
     return eps_p * rho_p * D_2
 
 
-def run(case_path, size, steps, comm):
+def run(case_path, size, steps, comm, overrides=()):
     """Time `steps` gas steps on the case's mesh at mesh.size = size; figures as a dict."""
-    case = load_case(case_path, {"mesh.size": size})
+    case = load_case(case_path, [*overrides, f"mesh.size={size}"])
     t0 = time.perf_counter()
     dom = create_domain(case, comm)
     t_mesh = time.perf_counter() - t0
     t0 = time.perf_counter()
-    gas = GasSolver(dom.mesh, dom.facet_tags, rho_g=case.gas.density, mu_g=case.gas.viscosity,
-                    dt=case.time.dt, gravity=(0.0,) * dom.mesh.geometry.dim,
-                    noslip_tags=(TAGS["walls"], TAGS["obstacle"]),
-                    pressure_tags={TAGS["inlet"]: 0.0, TAGS["outlet"]: 0.0})
+    bnd = family("outlet").create(case.outlet).boundaries(TAGS, dom.mesh.geometry.dim)
+    gas = coupled_gas_solver(case, dom, bnd, set(TAGS.values()))
     t_setup = time.perf_counter() - t0
     rng = np.random.default_rng(1 + comm.rank)
     beta0 = ergun_beta(case, SLIP)
     v_p = np.array([0.0, -SLIP])
-    gas.eps_g.x.array[:] = 1.0 - EPS_P
+    gas.set_coupling(eps_g=np.full(gas.eps_g.x.array.size, 1.0 - EPS_P))
     n_q = gas.Q.dofmap.index_map.size_local + gas.Q.dofmap.index_map.num_ghosts
     n_v = gas.Q1v.dofmap.index_map.size_local + gas.Q1v.dofmap.index_map.num_ghosts
     assert n_v == n_q  # P1 vector blocks are numbered like the P1 scalar dofs
     records = []
-    from dolfinx import fem
-    u1 = fem.Function(gas.Q1v)
     for k in range(steps + 1):
-        gas.eps_g_n.x.array[:] = gas.eps_g.x.array
+        gas.roll_eps_g()
         noise = 1.0 + 0.05 * rng.standard_normal(n_q)
-        gas.eps_g.x.array[:] = 1.0 - np.clip(EPS_P * noise, 0.3, 0.6)
-        gas.eps_g.x.scatter_forward()
-        gas.beta.x.array[:] = beta0 * noise
-        gas.beta.x.scatter_forward()
-        u1.interpolate(gas.u_n)
-        slip = u1.x.array.reshape(n_v, -1) - v_p
-        gas.f_p.x.array[:] = (gas.beta.x.array[:, None] * slip).ravel()
+        eps_p = np.clip(EPS_P * noise, 0.3, 0.6)
+        beta = beta0 * noise
+        # the coupled step's exchange terms: f_p = beta v_p (drag implicit in the gas),
+        # j_p = eps_p v_p (the particle volume flux of the continuity equation)
+        gas.set_coupling(eps_g=1.0 - eps_p, beta=beta, f_p=(beta[:, None] * v_p).ravel(),
+                         j_p=(eps_p[:, None] * v_p).ravel())
         t0 = time.perf_counter()
         info = gas.step()
         info["total"] = time.perf_counter() - t0
@@ -108,18 +104,20 @@ def main(argv=None):
     ap.add_argument("--sizes", type=float, nargs="+", default=[0.00333, 0.002])
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V",
+                    help="case overrides, e.g. --set solver.momentum.pc_type=ilu")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     comm = MPI.COMM_WORLD
     if args.child or comm.size > 1:  # one configuration set on the ranks we were given
-        runs = [run(args.case, s, args.steps, comm) for s in args.sizes]
+        runs = [run(args.case, s, args.steps, comm, args.overrides) for s in args.sizes]
         if comm.rank == 0:
             print(json.dumps({"runs": runs}))
         return
     runs = []
     for ranks in args.ranks:
         if ranks == 1:
-            runs += [run(args.case, s, args.steps, comm) for s in args.sizes]
+            runs += [run(args.case, s, args.steps, comm, args.overrides) for s in args.sizes]
             continue
         mpirun = shutil.which("mpirun")
         if mpirun is None:
@@ -127,7 +125,7 @@ def main(argv=None):
             continue
         cmd = [mpirun, "--allow-run-as-root", "--oversubscribe", "-n", str(ranks), sys.executable,
                __file__, "--child", "--case", args.case, "--steps", str(args.steps),
-               "--sizes", *map(str, args.sizes)]
+               "--sizes", *map(str, args.sizes), *(f"--set={o}" for o in args.overrides)]
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT),
                                                            os.environ.get("PYTHONPATH", "")]))
         res = subprocess.run(cmd, capture_output=True, text=True, env=env)

@@ -1,8 +1,16 @@
 """fempic: finite-element MP-PIC (CPFD) for dense gas-particle flow, built on FEniCSx.
 
 Data flows one way:
-case file -> validated Case -> gmsh geometry -> dolfinx mesh and tags -> time loop
-(locate parcels, interpolate gas, push parcels, walls, feed and outlet, project onto the mesh,
-gas step) -> observables -> outputs.
+case file -> validated Case (fempic.case) -> gmsh geometry and dolfinx mesh (fempic.fem) ->
+the coupled step (fempic.simulation: locate parcels, interpolate gas, push, walls, feed and
+outlet, project onto the mesh, packing, gas) -> observables (fempic.observe) -> outputs;
+studies (fempic.study) drive many runs.  docs/architecture.md draws it.
 """
-__version__ = "0.1.0"
+import os as _os
+
+# numba's error highlighting wraps stdout with colorama, which writes a terminal reset after the
+# last line at exit (breaking "JSON on the last line" under mpirun); fempic's kernels do not
+# need it
+_os.environ.setdefault("NUMBA_DISABLE_ERROR_MESSAGE_HIGHLIGHTING", "1")
+
+__version__ = "0.2.0"

@@ -49,9 +49,9 @@ from fempic.fem import compat
 _DEFAULT_OPTIONS = {
     "momentum": {"ksp_type": "gmres", "pc_type": "sor", "ksp_rtol": 1e-8},
     "pressure": {"ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": 1e-8},
-    # the P2 mass matrix never changes: factorise once (3D at scale: cg + bjacobi/icc instead)
-    "correction": {"ksp_type": "preonly", "pc_type": "cholesky",
-                   "pc_factor_mat_solver_type": "mumps"},
+    # the P2 mass matrix never changes: factorise once (PETSc's own Cholesky in serial, MUMPS
+    # in parallel: compat.direct_solver_package; 3D at scale: cg + bjacobi/icc instead)
+    "correction": {"ksp_type": "preonly", "pc_type": "cholesky"},
 }
 _instances = itertools.count()
 
@@ -182,6 +182,7 @@ class GasSolver:
             self._nullspace = PETSc.NullSpace().create(constant=True, comm=mesh.comm)
         self._ksp = self._make_solvers(petsc_options or {})
         self._forces, self._flux_forms = {}, {}
+        self._bflux_current = False
 
     # -- set-up helpers ------------------------------------------------------------------------
     def _check_tags(self, noslip, slip, pressure, velocity):
@@ -232,7 +233,11 @@ class GasSolver:
             ksp.setOperators(A)
             prefix = f"fempic_gas{k}_{name}_"
             ksp.setOptionsPrefix(prefix)
-            for key, value in {**_DEFAULT_OPTIONS[name], **petsc_options.get(name, {})}.items():
+            defaults = dict(_DEFAULT_OPTIONS[name])
+            if defaults.get("ksp_type") == "preonly":
+                defaults["pc_factor_mat_solver_type"] = compat.direct_solver_package(
+                    self.mesh.comm)
+            for key, value in {**defaults, **petsc_options.get(name, {})}.items():
                 opts[prefix + key.lstrip("-")] = (str(value).lower() if isinstance(value, bool)
                                                   else value)
             ksp.setFromOptions()
@@ -316,8 +321,7 @@ class GasSolver:
             for dofs in self._p_dofs.values():
                 r[dofs] = 0.0
             self.p.x.array[:] -= r
-        compat.assemble_vector(self._Lflux, self._bflux)  # boundary fluxes of this step
-        compat.ghost_update_add(self._bflux)
+        self._bflux_current = False        # flux() assembles this step's boundary fluxes
         du = self.mesh.comm.allreduce(np.abs(self.u.x.array - self.u_n.x.array).max(initial=0),
                                       op=MPI.MAX)
         umax = self.mesh.comm.allreduce(np.abs(self.u.x.array).max(initial=0), op=MPI.MAX)
@@ -333,9 +337,14 @@ class GasSolver:
         On a pressure boundary it is the consistent flux of the last step's continuity equation
         (its residual at the boundary's dofs), so that the outward fluxes and
         d/dt integral(eps_g) balance to solver tolerance; elsewhere the plain integral.
-        Collective (call on every rank).
+        Collective (call on every rank), after ``step()`` and before the fields of the next
+        step are set.
         """
         comm = self.mesh.comm
+        if not self._bflux_current:
+            compat.assemble_vector(self._Lflux, self._bflux)
+            compat.ghost_update_add(self._bflux)
+            self._bflux_current = True
         if tag not in self._flux_forms:
             self._flux_forms[tag] = fem.form(self.eps_g * ufl.dot(self._u_s, self._n)
                                              * self._ds(tag))

@@ -66,9 +66,25 @@ from fempic.particles.outlet import Discharge
 from fempic.particles.parcels import Parcels
 from fempic.registry import family
 
-__all__ = ["Simulation", "Ledger", "MassBalanceError", "G"]
+__all__ = ["Simulation", "Ledger", "MassBalanceError", "G", "coupled_gas_solver"]
 
 G = 9.81
+
+
+def coupled_gas_solver(case: Case, domain, boundaries, present_tags) -> GasSolver:
+    """The gas solver of the coupled step: gauge pressure above ambient hydrostatics (no gravity
+    term), the particle volume flux in the continuity equation, drag implicit on both sides,
+    no convection (docs/coupling.md); boundaries from the outlet model, PETSc options from
+    [solver]."""
+    bnd = boundaries
+    return GasSolver(
+        domain.mesh, domain.facet_tags, rho_g=case.gas.density, mu_g=case.gas.viscosity,
+        dt=case.time.dt, gravity=(0.0,) * domain.mesh.geometry.dim,
+        noslip_tags=tuple(t for t in bnd["noslip"] if t in present_tags),
+        pressure_tags=bnd["pressure"], velocity_tags=bnd["velocity"],
+        particle_flux=True, implicit_drag=True, convection=False,
+        petsc_options={k: getattr(case.solver, k) for k in ("momentum", "pressure",
+                                                             "correction")})
 
 
 @dataclass
@@ -121,14 +137,7 @@ class Simulation:
         present = set().union(*comm.allgather(present))
         self.boundaries = bnd
         solver = case.solver
-        # gauge pressure above ambient hydrostatics: the gas carries no gravity term
-        self.gas = GasSolver(
-            mesh, self.domain.facet_tags, rho_g=case.gas.density, mu_g=case.gas.viscosity,
-            dt=self.dt, gravity=(0.0,) * self.gdim,
-            noslip_tags=tuple(t for t in bnd["noslip"] if t in present),
-            pressure_tags=bnd["pressure"], velocity_tags=bnd["velocity"],
-            particle_flux=True, implicit_drag=True, convection=False,
-            petsc_options={k: getattr(solver, k) for k in ("momentum", "pressure", "correction")})
+        self.gas = coupled_gas_solver(case, self.domain, bnd, present)
         self.cg = CellGeometry(mesh, self.domain.facet_tags)
         self.locator = Locator(self.cg)
         self.interp = Interpolator(self.cg)
@@ -167,6 +176,7 @@ class Simulation:
                              np.random.default_rng(par.seed + 1))
         self.phi = None
         self.fed = 0          # parcels fed by the silo so far (global)
+        self._lam = None      # (positions array, their barycentric coordinates)
         self.filtered = self.proj.length > 0
         self.stats = {"wall_hits": 0, "reverted": 0, "migrated": 0, "packing_iterations": 0,
                       "frictional_iterations": 0}
@@ -234,7 +244,8 @@ class Simulation:
         """eps_p of the parcels onto P1 (filtered); the gas gets eps_g = 1 - eps_p.  raw: the
         unfiltered deposit of the same parcels when the caller has it (it is filtered, not
         deposited again)."""
-        eps = self.proj.eps_p(self.parcels) if raw is None else self.proj.filter(raw)
+        eps = self.proj.eps_p(self.parcels, lam=self.barycentric()) if raw is None else \
+            self.proj.filter(raw)
         self.eps_p = eps
         self.gas.set_coupling(eps_g=1.0 - np.minimum(eps.x.array, 0.999))
         return eps
@@ -252,9 +263,17 @@ class Simulation:
         u_sqr = self.interp.value(self.proj.deposit(m * dev2, p, lam=lam), p.cell, lam) / mm
         return v_bar, u_sqr
 
+    def barycentric(self):
+        """The parcels' barycentric coordinates in their cells, computed once per set of
+        positions (every move, feed or migration makes new position arrays)."""
+        p = self.parcels
+        if self._lam is None or self._lam[0] is not p.x or len(self._lam[1]) != len(p):
+            self._lam = (p.x, self.locator.barycentric(p.x, p.cell))
+        return self._lam[1]
+
     def _gas_at_parcels(self):
         p = self.parcels
-        lam = self.locator.barycentric(p.x, p.cell)
+        lam = self.barycentric()
         vg = self.interp.value(self.gas.u, p.cell, lam)
         gradp = self.interp.grad(self.gas.p, p.cell, lam)
         eps_p = np.clip(self.interp.value(self.eps_p, p.cell, lam), 0.0, 0.999)
@@ -295,14 +314,14 @@ class Simulation:
         tic = _time.perf_counter()
         p = self.parcels
         if self.packing.eps_sub > 0.0 and self.filtered:
-            raw = self.proj.eps_p(p, filtered=False)
+            raw = self.proj.eps_p(p, lam=self.barycentric(), filtered=False)
             eps_f = self.deposit_eps(raw)
             eps_star = self.packing.sub_filter_target(eps_f, raw)
         else:
             eps_f = eps_star = self.deposit_eps()
         self.phi = self.packing.solve(eps_star, dt, coef=self.packing.coefficient(eps_f, beta, dt))
         self.stats["packing_iterations"] += getattr(self.packing, "iterations", 0)
-        lam = self.locator.barycentric(p.x, p.cell)
+        lam = self.barycentric()
         eps_here = self.interp.value(eps_star, p.cell, lam)
         grad_phi = self.interp.grad(self.phi, p.cell, lam)
         du = self.packing.correction_velocity(grad_phi, eps_here, p.extra["D"], dt)
@@ -319,7 +338,8 @@ class Simulation:
         self.gas.roll_eps_g()
         self.deposit_eps()
         p = self.parcels
-        j_p = self.proj.deposit(p.volume()[:, None] * p.v, p, filtered=self.filtered)
+        j_p = self.proj.deposit(p.volume()[:, None] * p.v, p, lam=self.barycentric(),
+                                filtered=self.filtered)
         self.gas.set_coupling(beta=beta.x.array, f_p=f_p.x.array, j_p=j_p.x.array)
         self.timing["coupling"] += _time.perf_counter() - tic
         tic = _time.perf_counter()
@@ -336,7 +356,7 @@ class Simulation:
         move by dt times the velocity change (a parcel's velocity is the one it moved with)."""
         tic = _time.perf_counter()
         p = self.parcels
-        lam = self.locator.barycentric(p.x, p.cell)
+        lam = self.barycentric()
         weights = p.mass() * (1.0 + p.extra["D"] * dt)     # the implicit drag's, as in step 3
         v_new = self.frictional.apply(p.v, p, lam, weights, self.phi, dt)
         self.stats["frictional_iterations"] += self.frictional.iterations

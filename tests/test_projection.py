@@ -147,12 +147,12 @@ def test_filter_solver_options_apply_to_their_projector_only():
     cg, loc, _ = build(mesh)
     p = random_owned_parcels(cg, loc, 300, np.random.default_rng(5))
     results = []
-    for opts in ({"pc_type": "gamg"}, {}):
+    for opts in ({"ksp_type": "cg", "pc_type": "gamg"}, {}):
         proj = Projector(mesh, Q1, depth=DEPTH, length=0.2, cg=cg, petsc_options=opts)
         results.append(proj.eps_p(p))
         results.append(proj._ksp.getPC().getType())
-    assert results[1] == "gamg" and results[3] == "jacobi"
-    # the same filtered field whichever preconditioner (CG rtol 1e-10)
+    assert results[1] == "gamg" and results[3] == "cholesky"    # the default: factorised once
+    # the same filtered field whichever solver (CG rtol 1e-10 against the direct solve)
     assert np.abs(results[0].x.array - results[2].x.array).max() < 1e-8 * results[2].x.array.max()
 
 

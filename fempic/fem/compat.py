@@ -207,6 +207,13 @@ def dirichlet_bc_on_dofs(value, dofs, V):
     return dolfinx.fem.dirichletbc(ScalarType(value), dofs, V)
 
 
+def direct_solver_package(comm):
+    """The sparse direct solver for a factorisation kept for many solves: PETSc's own
+    (sequential, the fastest back-substitution at these sizes) on one process, MUMPS on
+    several."""
+    return "petsc" if comm.size == 1 else "mumps"
+
+
 def ksp(comm, prefix, options):
     """A PETSc KSP configured from `options` (option name -> value) under its own prefix; the
     global options database is left as it was."""

@@ -21,11 +21,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from fempic.fem import compat
+from fempic.fem import compat, kernels
 from fempic.fem.locate import CellGeometry
 
-EDGES = {2: np.array([(1, 2), (0, 2), (0, 1)]),
-         3: np.array([(2, 3), (1, 3), (1, 2), (0, 3), (0, 2), (0, 1)])}
+def _int32(cells):
+    return np.ascontiguousarray(cells, dtype=np.int32)
 
 
 class Interpolator:
@@ -46,7 +46,7 @@ class Interpolator:
                 raise ValueError(f"Interpolator: element {family} {degree} not supported; "
                                  "allowed: Lagrange degree 1 or 2, DG degree 0 (scalar or "
                                  "vector)")
-            dofs = compat.cell_dofs(V)[:self.cg.n_cells]
+            dofs = np.ascontiguousarray(compat.cell_dofs(V)[:self.cg.n_cells], dtype=np.int32)
             self._spaces[key] = (V, dofs, degree, bs)
         return self._spaces[key][1:]
 
@@ -59,43 +59,29 @@ class Interpolator:
     def _squeeze(val, bs):
         return val[:, 0] if bs == 1 else val
 
-    def basis(self, lam, degree):
-        """(N, ndofs) basis values at barycentric coordinates lam (N, d+1)."""
-        if degree == 0:
-            return np.ones((lam.shape[0], 1))
-        if degree == 1:
-            return lam
-        e = EDGES[lam.shape[1] - 1]
-        return np.hstack([lam * (2.0 * lam - 1.0), 4.0 * lam[:, e[:, 0]] * lam[:, e[:, 1]]])
-
-    def basis_grad(self, lam, cells, degree):
-        """(N, ndofs, gdim) basis gradients."""
-        G = self.cg.A[cells]                           # grad l_i, (N, d+1, gdim)
-        if degree == 0:
-            return np.zeros((len(cells), 1, G.shape[2]))
-        if degree == 1:
-            return G
-        e = EDGES[G.shape[1] - 1]
-        gv = (4.0 * lam - 1.0)[:, :, None] * G
-        ge = 4.0 * (lam[:, e[:, 0], None] * G[:, e[:, 1]] + lam[:, e[:, 1], None] * G[:, e[:, 0]])
-        return np.concatenate([gv, ge], axis=1)
-
     def value(self, u, cells, lam):
-        """u at the points: (N,) for a scalar, (N, bs) for a vector field."""
-        coef, degree, bs = self._coefficients(u, cells)
-        return self._squeeze(np.einsum("nk,nkb->nb", self.basis(lam, degree), coef), bs)
+        """u at the points: (N,) for a scalar, (N, bs) for a vector field
+        (fempic.fem.kernels.gather_value)."""
+        dofs, degree, bs = self._layout(u)
+        out = np.empty((len(cells), bs))
+        kernels.gather_value(u.x.array.reshape(-1, bs), dofs, _int32(cells),
+                             np.ascontiguousarray(lam, dtype=np.float64), degree, out)
+        return self._squeeze(out, bs)
 
     def grad(self, u, cells, lam=None):
         """grad u at the points: (N, gdim) scalar, (N, bs, gdim) vector (row i: grad u_i).
 
-        P1 and DG0 gradients are constant per cell (lam not needed)."""
-        coef, degree, bs = self._coefficients(u, cells)
+        P1 and DG0 gradients are constant per cell (lam not needed)
+        (fempic.fem.kernels.gather_grad)."""
+        dofs, degree, bs = self._layout(u)
         if degree == 2 and lam is None:
             raise ValueError("Interpolator.grad: a P2 gradient needs the barycentric coordinates")
         if lam is None:
             lam = np.zeros((len(cells), self.cg.tdim + 1))
-        gr = np.matmul(coef.transpose(0, 2, 1), self.basis_grad(lam, cells, degree))
-        return gr[:, 0] if bs == 1 else gr
+        out = np.empty((len(cells), bs, self.cg.gdim))
+        kernels.gather_grad(u.x.array.reshape(-1, bs), dofs, self.cg.A, _int32(cells),
+                            np.ascontiguousarray(lam, dtype=np.float64), degree, out)
+        return out[:, 0] if bs == 1 else out
 
     def cell_average(self, u, cells):
         """Mean of u over each cell (exact for the element; see module docstring)."""

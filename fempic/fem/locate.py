@@ -21,10 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fempic.fem import compat
+from fempic.fem import compat, kernels
 
 TOL = 1e-12           # barycentric tolerance for "inside" (dimensionless)
-ARRIVED, HIT, PARTITION, LOST = 0, 1, 2, 3
+ARRIVED, HIT, PARTITION, LOST = (kernels.ARRIVED, kernels.HIT, kernels.PARTITION,
+                                 kernels.LOST)
 
 
 class CellGeometry:
@@ -179,11 +180,9 @@ class Locator:
 
     def barycentric(self, x, cells):
         """(N, d+1) barycentric coordinates of points x (N, gdim) in cells (N,)."""
-        G = self.cg.Ab.take(cells, axis=0)            # (N, gdim + 1, d + 1): A^T rows, then b
-        g = x.shape[1]
-        lam = G[:, g].copy()
-        for k in range(g):
-            lam += G[:, k] * x[:, k:k + 1]
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        lam = np.empty((x.shape[0], self.cg.tdim + 1))
+        kernels.barycentric(self.cg.Ab, x, np.ascontiguousarray(cells, dtype=np.int32), lam)
         return lam
 
     def inside(self, x, cells):
@@ -201,80 +200,42 @@ class Locator:
 
     def locate(self, x, cells_guess=None):
         """Local cell containing each point (walk from cells_guess, then tree search), or -1."""
-        x = np.asarray(x, dtype=np.float64)
+        x = np.ascontiguousarray(x, dtype=np.float64)
         n = len(x)
         cells = np.full(n, -1, np.int32) if cells_guess is None else \
             np.array(cells_guess, dtype=np.int32, copy=True)
-        found = np.zeros(n, dtype=bool)
-        act = np.flatnonzero(cells >= 0)
-        for _ in range(self.max_steps):
-            if act.size == 0:
-                break
-            c = cells[act]
-            lam = self.barycentric(x[act], c)
-            f = np.argmin(lam, axis=1)
-            ins = np.take_along_axis(lam, f[:, None], axis=1)[:, 0] >= -self.tol
-            found[act[ins]] = True
-            act, c, f = act[~ins], c[~ins], f[~ins]
-            nb = self.cg.neighbour[c, f]
-            cells[act] = nb
-            act = act[nb >= 0]
+        found = kernels.walk(self.cg.Ab, self.cg.neighbour, x, cells, self.tol, self.max_steps)
         rest = np.flatnonzero(~found)
         if rest.size:
             cells[rest] = self.search(x[rest])
         return cells
 
     def track(self, x0, x1, cells0):
-        """Follow the segments x0 -> x1 (x0 in cells0) through the cells; see TrackResult."""
+        """Follow the segments x0 -> x1 (x0 in cells0) through the cells; see TrackResult.
+
+        The walk along each segment is fempic.fem.kernels.track; the bounding-box tree
+        (dolfinx) takes the rare segments it cannot finish: a start point the walk from cells0
+        does not find (searched, then tracked again), and an end point not reached within
+        max_track_steps crossings or after circling a vertex (searched directly)."""
         cg, tol = self.cg, self.tol
-        x0 = np.asarray(x0, dtype=np.float64)
-        x1 = np.asarray(x1, dtype=np.float64)
+        x0 = np.ascontiguousarray(x0, dtype=np.float64)
+        x1 = np.ascontiguousarray(x1, dtype=np.float64)
         n, g = x0.shape
-        cell = np.array(cells0, dtype=np.int32, copy=True)
-        status = np.full(n, -1, np.int8)
-        t = np.zeros(n)
-        facet = np.full(n, -1, np.int8)
-        act = np.arange(n)
-        stall = np.zeros(n, np.int16)                 # crossings without progress in t
-        for it in range(self.max_track_steps):
-            if act.size == 0:
-                break
-            c = cell[act]
-            l1 = self.barycentric(x1[act], np.maximum(c, 0))
-            arrived = (l1.min(axis=1) >= -tol) & (c >= 0)
-            status[act[arrived]] = ARRIVED
-            act, c, l1 = act[~arrived], c[~arrived], l1[~arrived]
-            a = self.barycentric(x0[act], np.maximum(c, 0))
-            if it == 0:                               # x0 must be in cells0: else locate it
-                bad = (c < 0) | (a.min(axis=1) < -1e-9)
-                if bad.any():
-                    cell[act[bad]] = c[bad] = self.locate(x0[act[bad]], c[bad])
-                    status[act[c < 0]] = LOST
-                    cb = np.maximum(c[bad], 0)
-                    a[bad] = self.barycentric(x0[act[bad]], cb)
-                    l1[bad] = self.barycentric(x1[act[bad]], cb)
-                    now = (c >= 0) & (l1.min(axis=1) >= -tol)
-                    status[act[now]] = ARRIVED
-                    keep = (c >= 0) & ~now
-                    act, c, a, l1 = act[keep], c[keep], a[keep], l1[keep]
-            s = l1 - a
-            leaving = s < -tol                       # |s| below round-off: along the facet
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ti = np.where(leaving, -a / np.where(leaving, s, -1.0), np.inf)
-            f = np.argmin(ti, axis=1)
-            te = np.take_along_axis(ti, f[:, None], axis=1)[:, 0]
-            stuck = ~np.isfinite(te)          # outside w.r.t. a facet it moves along
-            f[stuck] = np.argmin((a + s)[stuck], axis=1)
-            te = np.minimum(np.maximum(np.where(stuck, 0.0, te), t[act]), 1.0)
-            stall[act] = np.where(te > t[act], 0, stall[act] + 1)
-            t[act] = te
-            facet[act] = f
-            nb = cg.neighbour[c, f]
-            stop = nb < 0
-            status[act[stop]] = np.where(cg.nbr_rank[c[stop], f[stop]] >= 0, PARTITION, HIT)
-            cell[act[~stop]] = nb[~stop]
-            act = act[~stop]
-            act = act[stall[act] < 32]           # circling round a vertex: give up below
+        cells0 = np.ascontiguousarray(cells0, dtype=np.int32)
+        status, cell, t, facet = kernels.track(cg.Ab, cg.neighbour, cg.nbr_rank, x0, x1,
+                                               cells0, tol, self.max_track_steps, 32)
+        redo = np.flatnonzero(status == kernels.NEED_SEARCH)
+        if redo.size:                         # start point not where its cell said: search it
+            c0 = self.search(x0[redo])
+            ok = c0 >= 0
+            status[redo[~ok]] = LOST
+            cell[redo[~ok]] = -1
+            i = redo[ok]
+            if i.size:
+                st2, c2, t2, f2 = kernels.track(cg.Ab, cg.neighbour, cg.nbr_rank, x0[i], x1[i],
+                                                c0[ok], tol, self.max_track_steps, 32)
+                st2[st2 == kernels.NEED_SEARCH] = LOST
+                status[i], cell[i], t[i], facet[i] = st2, c2, t2, f2
         act = np.flatnonzero(status < 0)
         if act.size:                          # not followed to the end: search x1 directly
             found = self.search(x1[act])

@@ -14,8 +14,10 @@ Conservative smoothing (`filter`): with K the P1 stiffness matrix and length L, 
     (M_L + L^2 K) q_s = M_L q        (natural, i.e. Neumann, boundary conditions).
 
 Since K 1 = 0, sum_i m_i q_s,i = sum_i m_i q_i: the integral is kept (a constant shift after the
-CG solve removes the solver residual's share); M_L + L^2 K is an M-matrix on meshes without
-obtuse angles, so q_s >= 0 there.  L is the filter length (m): the kernel's width.
+solve removes the solver residual's share); M_L + L^2 K is an M-matrix on meshes without
+obtuse angles, so q_s >= 0 there.  L is the filter length (m): the kernel's width.  The matrix
+does not change: it is factorised once (Cholesky: PETSc's own in serial, MUMPS in parallel;
+``[solver.filter]`` chooses another solver) and each filter is a back-substitution.
 """
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ from dolfinx import fem
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from fempic.fem import compat
+from fempic.fem import compat, kernels
 from fempic.fem.locate import CellGeometry
 from fempic.registry import Coefficient, Model, declare
 
@@ -61,7 +63,7 @@ class Projector(Model):
         self.rtol = float(rtol)
         self.petsc_options = dict(petsc_options or {})
         self.cg = CellGeometry(mesh) if cg is None else cg
-        self.dofs = compat.cell_dofs(Q1)[:self.cg.n_cells]
+        self.dofs = np.ascontiguousarray(compat.cell_dofs(Q1)[:self.cg.n_cells], dtype=np.int32)
         imap = Q1.dofmap.index_map
         self.n_owned = imap.size_local
         self.n_local = imap.size_local + imap.num_ghosts
@@ -74,6 +76,7 @@ class Projector(Model):
         b.destroy()
         self.total_m = self.comm.allreduce(self.m[:self.n_owned].sum(), op=MPI.SUM)
         self._ksp = None
+        self._rhs = None
         self._V1 = None
 
     # -- deposit ---------------------------------------------------------------------------
@@ -82,15 +85,23 @@ class Projector(Model):
             raise ValueError("Projector: parcels with cell = -1 (not located / exited); "
                              "locate them or remove them before projecting")
         if lam is not None:
-            return lam
-        c = parcels.cell
-        return np.einsum("nij,nj->ni", self.cg.A[c], parcels.x) + self.cg.b[c]
+            return np.ascontiguousarray(lam, dtype=np.float64)
+        lam = np.empty((len(parcels), self.cg.tdim + 1))
+        kernels.barycentric(self.cg.Ab, np.ascontiguousarray(parcels.x), parcels.cell, lam)
+        return lam
+
+    def _sums(self, values, cells, lam):
+        """(n_local, k) array of sum_p phi_i(x_p) values_p[j] per node, this rank's share
+        (fempic.fem.kernels.scatter)."""
+        acc = np.zeros((self.n_local, values.shape[1]))
+        kernels.scatter(self.dofs, np.ascontiguousarray(cells, dtype=np.int32), lam,
+                        np.ascontiguousarray(values), acc)
+        return acc
 
     def nodal_sum(self, values, cells, lam):
         """P1 Function of sum_p phi_i(x_p) values_p per node (ghost shares added to owners)."""
         f = fem.Function(self.Q1)
-        w = (lam * values[:, None]).ravel()
-        f.x.array[:] = np.bincount(self.dofs[cells].ravel(), weights=w, minlength=self.n_local)
+        f.x.array[:] = self._sums(np.asarray(values, float).reshape(-1, 1), cells, lam)[:, 0]
         compat.scatter_reverse_add(f)
         return f
 
@@ -103,10 +114,12 @@ class Projector(Model):
         if values.shape[0] != len(parcels):
             raise ValueError(f"Projector.deposit: {values.shape[0]} values for {len(parcels)} "
                              "parcels")
-        comps = [values] if values.ndim == 1 else [values[:, k] for k in range(values.shape[1])]
+        acc = self._sums(values.reshape(len(parcels), -1), parcels.cell, lam)
         out = []
-        for val in comps:
-            f = self.nodal_sum(val, parcels.cell, lam)
+        for k in range(acc.shape[1]):
+            f = fem.Function(self.Q1)
+            f.x.array[:] = acc[:, k]
+            compat.scatter_reverse_add(f)
             f.x.array[:] /= self.depth * self.m
             compat.scatter_forward(f)
             out.append(self.filter(f) if filtered else f)
@@ -148,8 +161,10 @@ class Projector(Model):
             diag.array[:] = self.m[:self.n_owned]
             A.setDiagonal(diag, addv=PETSc.InsertMode.ADD_VALUES)
             A.assemble()
-            opts = {"ksp_type": "cg", "pc_type": "jacobi", "ksp_rtol": self.rtol,
-                    "ksp_atol": 1e-300, "ksp_max_it": 1000, **self.petsc_options}
+            opts = {"ksp_type": "preonly", "pc_type": "cholesky",
+                    "pc_factor_mat_solver_type": compat.direct_solver_package(self.comm),
+                    "ksp_rtol": self.rtol,
+                    "ksp_atol": 1e-300, **self.petsc_options}
             ksp = compat.ksp(self.comm, f"fempic_filter_{id(self)}_", opts)
             ksp.setOperators(A)
             self._A, self._ksp = A, ksp
@@ -160,14 +175,15 @@ class Projector(Model):
         if self.length == 0.0:
             return f
         ksp = self._solver()
-        rhs = fem.Function(self.Q1)
-        rhs.x.array[:] = self.m * f.x.array
+        if self._rhs is None:
+            self._rhs = fem.Function(self.Q1)
+        self._rhs.x.array[:] = self.m * f.x.array
         out = fem.Function(self.Q1)
         out.x.array[:] = f.x.array
-        ksp.setInitialGuessNonzero(True)
-        ksp.solve(compat.petsc_vector(rhs), compat.petsc_vector(out))
+        ksp.setInitialGuessNonzero(ksp.getType() != "preonly")
+        ksp.solve(compat.petsc_vector(self._rhs), compat.petsc_vector(out))
         if ksp.getConvergedReason() < 0:
-            raise RuntimeError(f"Projector.filter: CG did not converge "
+            raise RuntimeError(f"Projector.filter: the {ksp.getType()} solve failed "
                                f"(reason {ksp.getConvergedReason()})")
         compat.scatter_forward(out)
         deficit = self.integral(f) - self.integral(out)

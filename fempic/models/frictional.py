@@ -151,7 +151,8 @@ class _FrictionBase(Model):
         self._facet_tags = facet_tags
         self.bcs = [compat.dirichlet_bc(np.zeros(self.gdim), V, fdim, facets)]
         self._A = None
-        opts = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
+        opts = {"ksp_type": "preonly", "pc_type": "lu",
+                "pc_factor_mat_solver_type": compat.direct_solver_package(mesh.comm)}
         opts.update(petsc_options or {})
         self._ksp = compat.ksp(mesh.comm, f"fempic_frictional_{id(self)}_", opts)
         # lumped masses m_i per vector block, in V's ordering

@@ -214,8 +214,10 @@ class ImplicitPacking(Packing):
     sum_i m_i (E(phi_i) - eps*_i phi_i) + phi.K_c phi / 2 (E' = eps), so the solution is unique.
 
     Newton: J = diag(m_i eps'(phi_i)) + K_c, symmetric positive definite, solved with PETSc
-    (direct LU through MUMPS by default; any KSP/PC through ``petsc_options``, e.g.
-    ``{"ksp_type": "cg", "pc_type": "gamg"}`` for large meshes).  The update is applied in
+    (by default CG with block-Jacobi incomplete Cholesky to 1e-12 relative, an inexact Newton
+    whose linear error stays far below the Newton tolerance; any KSP/PC through
+    ``petsc_options``, e.g. ``{"ksp_type": "preonly", "pc_type": "lu",
+    "pc_factor_mat_solver_type": "mumps"}`` for a direct solve).  The update is applied in
     phi at dense nodes (eps >= eps_switch, where eps(phi) is flat and smooth) and in eps at
     dilute nodes (where eps(phi) ~ phi^(1/beta) has an infinite slope at 0 and Newton in phi
     would stall or oscillate): both are the same linearisation, d eps_i = d phi_i / tau_p'.
@@ -286,11 +288,14 @@ class ImplicitPacking(Packing):
         self._J = None
         self._have_previous = False
 
-        opts = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
+        opts = {"ksp_type": "cg", "pc_type": "bjacobi", "sub_pc_type": "icc", "ksp_rtol": 1e-12,
+                "ksp_atol": 1e-300}
         if petsc_options:
             opts.update(petsc_options)
         self.petsc_options = opts
         self._ksp = compat.ksp(self._comm, f"fempic_packing_{id(self)}_", opts)
+        self._direct = None
+        self.direct_fallbacks = 0          # linear solves the configured KSP did not finish
 
         # phi = 0 on open boundaries: owned local dof indices, and their global rows
         self._open = compat.boundary_dofs(V, facet_tags, open_tags)
@@ -355,6 +360,24 @@ class ImplicitPacking(Packing):
         from mpi4py import MPI
         return self._comm.allreduce(float(np.sum(a)), op=MPI.SUM)
 
+    def _linear_solve(self):
+        """J dphi = -R into self._x: the configured KSP, and where it fails (CG on a nearly
+        singular J: a closed bed at the zeta branch, where J is the Neumann Laplacian K_c plus
+        a diagonal ~1e-9 of it) a direct factorisation of the same J (counted in
+        ``direct_fallbacks``)."""
+        self._ksp.setOperators(self._J)
+        self._ksp.solve(self._b, self._x)
+        if self._ksp.getConvergedReason() > 0:
+            return
+        from fempic.fem import compat
+        if self._direct is None:
+            self._direct = compat.ksp(self._comm, f"fempic_packing_direct_{id(self)}_", {
+                "ksp_type": "preonly", "pc_type": "lu",
+                "pc_factor_mat_solver_type": "mumps"})
+        self._direct.setOperators(self._J)
+        self._direct.solve(self._b, self._x)
+        self.direct_fallbacks += 1
+
     # -- the solve ----------------------------------------------------------------------------
     def solve(self, eps_star, dt, coef=None, phi0=None):
         """Solve (P) for phi (returned as the P1 Function ``self.phi``)."""
@@ -406,8 +429,7 @@ class ImplicitPacking(Packing):
             if self._comm.allreduce(op.size):
                 self._J.zeroRowsColumns(self._open_rows, diag=1.0)
             self._b.array[:] = -R
-            self._ksp.setOperators(self._J)
-            self._ksp.solve(self._b, self._x)
+            self._linear_solve()
             dphi = self._x.array.copy()
             # dilute nodes: the same linearisation written for d eps (exact row relation,
             # free of the 1/tau' -> infinity of the phi form)

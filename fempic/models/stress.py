@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from numba import njit
 
 from fempic.case.schema import Particles, spec_of
 from fempic.errors import CaseError
@@ -70,16 +71,15 @@ class HarrisCrighton(Model):
         return (f"HarrisCrighton(p_s={self.p_s}, beta={self.beta}, zeta={self.zeta}, "
                 f"eps_cp={self.eps_cp})")
 
-    def _denominator(self, e):
-        return np.maximum(self.eps_cp - e, self.zeta * (1.0 - e))
+    def _args(self):
+        return self.p_s, self.beta, self.zeta, self.eps_cp
 
     def tau(self, eps_p):
         """tau_p(eps_p), eq. (9), Pa; eps_p < 0 -> 0; eps_p >= 1 -> inf."""
         e = np.asarray(eps_p, dtype=float)
-        ep = np.maximum(e, 0.0)
-        with np.errstate(divide="ignore"):
-            out = self.p_s * ep ** self.beta / self._denominator(ep)
-        return np.where(e >= 1.0, np.inf, out)
+        out = np.empty(e.size)
+        _tau(np.ascontiguousarray(e).ravel(), *self._args(), out)
+        return out.reshape(e.shape) if e.ndim else out[0]
 
     def dtau(self, eps_p):
         r"""d tau_p / d eps_p (Pa).
@@ -90,22 +90,16 @@ class HarrisCrighton(Model):
             p_s beta e^(beta-1) / (zeta (1 - e)) + p_s e^beta / (zeta (1 - e)^2)
         At the switch point eps_s the first branch's (left) value is returned.
         """
-        e = np.maximum(np.asarray(eps_p, dtype=float), 0.0)
-        a = self.eps_cp - e
-        b = self.zeta * (1.0 - e)
-        first = a >= b
-        den = np.where(first, a, b)
-        dden = np.where(first, -1.0, -self.zeta)        # d(den)/d eps
-        with np.errstate(divide="ignore", invalid="ignore"):
-            num = self.p_s * e ** self.beta
-            dnum = self.p_s * self.beta * e ** (self.beta - 1.0)
-            out = dnum / den - num * dden / (den * den)
-        return np.where(e >= 1.0, np.inf, out)
+        e = np.asarray(eps_p, dtype=float)
+        out = np.empty(e.size)
+        _dtau(np.ascontiguousarray(e).ravel(), *self._args(), out)
+        return out.reshape(e.shape) if e.ndim else out[0]
 
     def eps_of_tau(self, tau, tol=1e-15, max_it=200, guess=None):
-        r"""Inverse of eq. (9): the eps_p in [0, 1) with tau_p(eps_p) = tau (vectorised).
+        r"""Inverse of eq. (9): the eps_p in [0, 1) with tau_p(eps_p) = tau (per value, compiled).
 
-        Safeguarded Newton on h(e) = log tau_p(e) - log tau (monotone increasing), inside a
+        Safeguarded Newton on h(e) = log tau_p(e) - log tau (monotone increasing;
+        h = beta log e - log(den(e)) - log(tau / p_s), h' = beta / e - den' / den), inside a
         bracket that is known analytically for each branch, falling back to bisection whenever
         a Newton step leaves the bracket.  With K = tau / p_s:
           first branch (tau <= tau_s):  e in [max(0, eps_cp - eps_cp^beta / K),
@@ -113,53 +107,103 @@ class HarrisCrighton(Model):
           zeta branch (tau > tau_s):    e in [max(eps_s, 1 - 1/(zeta K)),
                                                1 - eps_s^beta / (zeta K)]
         tau <= 0 -> 0.  guess (same shape as tau, optional): a starting point, e.g. the
-        previous Newton iterate's eps (used where it lies inside the bracket).
+        previous Newton iterate's eps (used where it lies inside the bracket).  Each value is
+        its own Newton loop (fempic.models.stress._eps_of_tau), stopping when it converges.
         """
         t = np.asarray(tau, dtype=float)
-        shape = t.shape
-        t = t.ravel()
-        out = np.zeros_like(t)
-        pos = t > 0.0
-        if not np.any(pos):
-            return out.reshape(shape)
-        tp = t[pos]
-        K = tp / self.p_s
-        beta, ecp, es, z = self.beta, self.eps_cp, self.eps_s, self.zeta
-        first = tp <= self.tau_s
-        with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-            lo = np.where(first, np.maximum(0.0, ecp - ecp ** beta / K),
-                          np.maximum(es, 1.0 - 1.0 / (z * K)))
-            hi = np.where(first, np.minimum(es, (K * ecp) ** (1.0 / beta)),
-                          1.0 - es ** beta / (z * K))
-        hi = np.minimum(np.maximum(hi, lo), np.nextafter(1.0, 0.0))
-        logt = np.log(tp)
+        g = np.full(t.size, -1.0) if guess is None else \
+            np.ascontiguousarray(np.asarray(guess, dtype=float)).ravel()
+        out = np.empty(t.size)
+        _eps_of_tau(np.ascontiguousarray(t).ravel(), g, *self._args(), self.eps_s, self.tau_s,
+                    tol, max_it, out)
+        return out.reshape(t.shape)
+
+
+# ----------------------------------------------------------------------------------------------
+# Kernels: eq. (9), its derivative and its inverse, one value at a time
+# ----------------------------------------------------------------------------------------------
+
+@njit(cache=True, error_model="numpy")
+def _tau1(e, p_s, beta, zeta, eps_cp):
+    if e >= 1.0:
+        return np.inf
+    ep = max(e, 0.0)
+    return p_s * ep ** beta / max(eps_cp - ep, zeta * (1.0 - ep))
+
+
+@njit(cache=True, error_model="numpy")
+def _dtau1(e, p_s, beta, zeta, eps_cp):
+    e = max(e, 0.0)
+    if e >= 1.0:
+        return np.inf
+    a = eps_cp - e
+    b = zeta * (1.0 - e)
+    if a >= b:
+        den, dden = a, -1.0
+    else:
+        den, dden = b, -zeta
+    return p_s * beta * e ** (beta - 1.0) / den - p_s * e ** beta * dden / (den * den)
+
+
+@njit(cache=True, error_model="numpy")
+def _tau(e, p_s, beta, zeta, eps_cp, out):
+    for j in range(e.size):
+        out[j] = _tau1(e[j], p_s, beta, zeta, eps_cp)
+
+
+@njit(cache=True, error_model="numpy")
+def _dtau(e, p_s, beta, zeta, eps_cp, out):
+    for j in range(e.size):
+        out[j] = _dtau1(e[j], p_s, beta, zeta, eps_cp)
+
+
+@njit(cache=True, error_model="numpy")
+def _eps_of_tau(tau, guess, p_s, beta, zeta, eps_cp, eps_s, tau_s, tol, max_it, out):
+    """The safeguarded Newton of HarrisCrighton.eps_of_tau for each value (guess < 0: none),
+    on h = log tau_p - log tau written with logarithms only (no powers)."""
+    top = np.nextafter(1.0, 0.0)
+    log_ps = np.log(p_s)
+    ecp_b, es_b = eps_cp ** beta, eps_s ** beta
+    for j in range(tau.size):
+        t = tau[j]
+        if not t > 0.0:
+            out[j] = 0.0
+            continue
+        K = t / p_s
+        if t <= tau_s:
+            lo = max(0.0, eps_cp - ecp_b / K)
+            hi = min(eps_s, (K * eps_cp) ** (1.0 / beta))
+        else:
+            lo = max(eps_s, 1.0 - 1.0 / (zeta * K))
+            hi = 1.0 - es_b / (zeta * K)
+        hi = min(max(hi, lo), top)
+        logt = np.log(t) - log_ps
         x = 0.5 * (lo + hi)
-        if guess is not None:
-            g0 = np.asarray(guess, dtype=float).ravel()[pos]
-            inside = (g0 > lo) & (g0 < hi)
-            x[inside] = g0[inside]
-        active = np.ones(x.shape, dtype=bool)
+        if lo < guess[j] < hi:
+            x = guess[j]
         for _ in range(max_it):
-            xa = x[active]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ta = self.tau(xa)
-                h = np.log(ta) - logt[active]
-                dh = self.dtau(xa) / ta
-            # bracket update (h increasing)
-            lo_a, hi_a = lo[active], hi[active]
-            lo_a = np.where(h < 0.0, xa, lo_a)
-            hi_a = np.where(h > 0.0, xa, hi_a)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                xn = xa - h / dh
-            bad = ~np.isfinite(xn) | (xn <= lo_a) | (xn >= hi_a)
-            xn = np.where(bad, 0.5 * (lo_a + hi_a), xn)
-            step = np.abs(xn - xa)
-            lo[active], hi[active], x[active] = lo_a, hi_a, xn
-            done = (step <= tol * np.maximum(xn, 1e-300)) | (h == 0.0) | \
-                   (hi_a - lo_a <= 4.0 * np.spacing(np.maximum(hi_a, 1e-300)))
-            idx = np.flatnonzero(active)
-            active[idx[done]] = False
-            if not np.any(active):
+            # h = log tau_p(x) - log t = beta log x - log den(x) - log(t / p_s), h' = tau'/tau
+            a = eps_cp - x
+            b = zeta * (1.0 - x)
+            if a >= b:
+                h = beta * np.log(x) - np.log(a) - logt
+                dh = beta / x + 1.0 / a
+            else:
+                h = beta * np.log(x) - np.log(b) - logt
+                dh = beta / x + 1.0 / (1.0 - x)
+            if h < 0.0:
+                lo = x
+            if h > 0.0:
+                hi = x
+            xn = x - h / dh
+            # outside the bracket: bisect (a step below round-off leaves xn = x on the
+            # bracket's end, which is convergence, not a reason to bisect)
+            if not np.isfinite(xn) or xn < lo or xn > hi:
+                xn = 0.5 * (lo + hi)
+            step = abs(xn - x)
+            x = xn
+            hh = max(hi, 1e-300)
+            if step <= tol * max(xn, 1e-300) or h == 0.0 or \
+                    hi - lo <= 4.0 * (np.nextafter(hh, np.inf) - hh):
                 break
-        out[pos] = x
-        return out.reshape(shape)
+        out[j] = x

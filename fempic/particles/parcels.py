@@ -134,7 +134,7 @@ class Parcels:
     # -- physical quantities -------------------------------------------------------------------
     def volume(self):
         """Solid volume per parcel, V_p = n pi d^3 / 6 [m^3]."""
-        return np.pi / 6.0 * self.d ** 3 * self.n
+        return (np.pi / 6.0) * self.d * self.d * self.d * self.n
 
     def mass(self):
         """Mass per parcel, m_p = rho_p V_p [kg]."""
