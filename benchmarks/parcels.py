@@ -4,9 +4,10 @@ One step of the parcel phase, alone (no gas solve): barycentric coordinates in t
 interpolation of a P2 gas velocity, a P1 pressure gradient and a P1 gas fraction, a simple
 push (linear drag towards the gas, pressure gradient, gravity), the wall step (tracking every
 parcel from its old to its new position, reflections, exits), and the projection of eps_p
-with the conservative filter.  Also micro-timings of the three guide operations: locating
+with the conservative filter, and the sort of the parcels by cell that the simulation makes
+every SORT_EVERY steps (its cost spread over them).  Also micro-timings of the three guide operations: locating
 1e5 points by the walk from their previous cells, depositing 1e5 parcels, evaluating a P2
-vector at 1e5 points.  The mesh is the paper's 2D channel (fempic.fem.geometry.create_domain of the
+vector at 1e5 points (parcels sorted by cell).  The mesh is the paper's 2D channel (fempic.fem.geometry.create_domain of the
 case); if that cannot be built, a rectangle of the channel's size and cell count (said in the
 output).  Prints a table, then one JSON object on the last line.
 
@@ -35,6 +36,7 @@ from fempic.fem.locate import CellGeometry, Locator  # noqa: E402
 from fempic.particles.parcels import Parcels  # noqa: E402
 from fempic.fem.projection import Projector  # noqa: E402
 from fempic.particles.walls import RestitutionWalls  # noqa: E402
+from fempic.simulation import SORT_EVERY  # noqa: E402
 
 G = np.array([0.0, -9.81])
 
@@ -91,6 +93,11 @@ def seed_parcels(cg, loc, n, rng):
 def run_size(n, steps, dt, cg, loc, ip, proj, walls, flds, rng):
     u, pr, eg = flds
     p = seed_parcels(cg, loc, n, rng)
+    # the simulation keeps the parcels sorted by cell (fempic.simulation.SORT_EVERY steps); the
+    # sort's cost is counted, spread over that many steps
+    t0 = time.perf_counter()
+    p.sort_by_cell()
+    sort_per_step = (time.perf_counter() - t0) / SORT_EVERY
     tm = dict.fromkeys(["barycentric", "interpolate", "push", "walls", "project"], 0.0)
     lam = loc.barycentric(p.x, p.cell)                    # warm-up: dofmap caches, JIT
     ip.value(u, p.cell, lam), ip.grad(pr, p.cell), ip.value(eg, p.cell, lam), proj.eps_p(p)
@@ -123,6 +130,7 @@ def run_size(n, steps, dt, cg, loc, ip, proj, walls, flds, rng):
         for k, a, b in (("barycentric", t0, t1), ("interpolate", t1, t2), ("push", t2, t3),
                         ("walls", t3, t4), ("project", t4, t5)):
             tm[k] += b - a
+    tm["sort"] = steps * sort_per_step
     total = sum(tm.values())
     return {"parcels": n, "steps": steps, "wall_time_s": total,
             "parcel_steps_per_s": n * steps / total,
@@ -142,6 +150,7 @@ def best(f, repeat=5):
 
 def guide_timings(cg, loc, ip, proj, u, rng):
     p = seed_parcels(cg, loc, 100_000, rng)
+    p.sort_by_cell()
     x2 = p.x + 0.2 * cg.h_min[p.cell, None] * rng.normal(size=p.x.shape)
     lam = loc.barycentric(p.x, p.cell)
     vol = p.volume()

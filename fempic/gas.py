@@ -117,6 +117,7 @@ class GasSolver:
         zero = np.zeros(gdim, dtype=PETSc.ScalarType)
         bcu += [compat.dirichlet_bc(zero, V, fdim, facet_tags.find(t)) for t in noslip_tags]
         self._bcu = bcu
+        self._bcu_homogeneous = not velocity_tags      # no-slip and slip conditions: v = 0
         self._p_dofs, bcp = {}, []
         for tag, value in pressure_tags.items():
             dofs = fem.locate_dofs_topological(Q, fdim, facet_tags.find(tag))
@@ -246,6 +247,17 @@ class GasSolver:
             ksps[name].setInitialGuessNonzero(ksps[name].getType() != "preonly")
         return ksps
 
+    @staticmethod
+    def _lift(b, a, bcs, homogeneous):
+        """Dirichlet values into an assembled right-hand side: lifting b -= A g and b = g on
+        the constrained dofs; with g = 0 the lifting subtracts zeros and is skipped (ghost
+        contributions are still added to their owners)."""
+        if homogeneous:
+            compat.ghost_update_add(b)
+            compat.set_bc(b, bcs)
+        else:
+            compat.apply_lifting(b, a, bcs)
+
     # -- public ----------------------------------------------------------------------------------
     def set_coupling(self, eps_g=None, beta=None, f_p=None, j_p=None):
         """The particle side of the next step, as arrays of the Functions' dofs (owned and
@@ -288,7 +300,7 @@ class GasSolver:
         # 1. tentative velocity
         compat.assemble_matrix(self._a1, self._bcu, self._A1)
         compat.assemble_vector(self._L1, self._b1)
-        compat.apply_lifting(self._b1, self._a1, self._bcu)
+        self._lift(self._b1, self._a1, self._bcu, self._bcu_homogeneous)
         t1 = time.perf_counter()
         self._solve("momentum", self._b1, self._u_s)
         t2 = time.perf_counter()
@@ -296,7 +308,7 @@ class GasSolver:
         # 2. pressure increment
         compat.assemble_matrix(self._a2, self._bcp, self._A2)
         compat.assemble_vector(self._L2, self._b2)
-        compat.apply_lifting(self._b2, self._a2, self._bcp)
+        self._lift(self._b2, self._a2, self._bcp, True)      # dp = 0 on pressure boundaries
         if self._nullspace is not None:
             self._A2.setNullSpace(self._nullspace)
             self._nullspace.remove(self._b2)
@@ -306,7 +318,7 @@ class GasSolver:
         t_asm, t_sol["pressure"] = t_asm + t3 - t2, t4 - t3
         # 3. velocity update (mass matrix assembled once), pressure update
         compat.assemble_vector(self._L3, self._b3)
-        compat.apply_lifting(self._b3, self._a3, self._bcu)
+        self._lift(self._b3, self._a3, self._bcu, self._bcu_homogeneous)
         t5 = time.perf_counter()
         self._solve("correction", self._b3, self.u)
         t6 = time.perf_counter()

@@ -69,6 +69,10 @@ from fempic.registry import family
 __all__ = ["Simulation", "Ledger", "MassBalanceError", "G", "coupled_gas_solver"]
 
 G = 9.81
+#: steps between sorts of the parcels by cell: the per-parcel loops then read the cell and node
+#: arrays in order (1.5-1.8x faster gathers and tracking at 1e6 parcels; a sort costs about
+#: two steps' gathers)
+SORT_EVERY = 20
 
 
 def coupled_gas_solver(case: Case, domain, boundaries, present_tags) -> GasSolver:
@@ -246,6 +250,10 @@ class Simulation:
         deposited again)."""
         eps = self.proj.eps_p(self.parcels, lam=self.barycentric()) if raw is None else \
             self.proj.filter(raw)
+        return self._set_eps(eps)
+
+    def _set_eps(self, eps):
+        """eps_p (a P1 Function) becomes the step's; the gas gets eps_g = 1 - eps_p."""
         self.eps_p = eps
         self.gas.set_coupling(eps_g=1.0 - np.minimum(eps.x.array, 0.999))
         return eps
@@ -256,9 +264,9 @@ class Simulation:
         interpolated back), for collision damping (fempic.models.damping)."""
         p = self.parcels
         m = p.mass()
-        mm = np.maximum(self.interp.value(self.proj.deposit(m, p, lam=lam), p.cell, lam), 1e-300)
-        v_bar = self.interp.value(self.proj.deposit(m[:, None] * v, p, lam=lam), p.cell,
-                                  lam) / mm[:, None]
+        rho, mom = self.proj.deposit_fields([m, m[:, None] * v], p, lam=lam)
+        mm = np.maximum(self.interp.value(rho, p.cell, lam), 1e-300)
+        v_bar = self.interp.value(mom, p.cell, lam) / mm[:, None]
         dev2 = np.sum((v - v_bar) ** 2, axis=1)
         u_sqr = self.interp.value(self.proj.deposit(m * dev2, p, lam=lam), p.cell, lam) / mm
         return v_bar, u_sqr
@@ -284,6 +292,8 @@ class Simulation:
         dt, par, gas = self.dt, self.case.particles, self.case.gas
         p = self.parcels
         tic = _time.perf_counter()
+        if self.nstep % SORT_EVERY == 0:
+            p.sort_by_cell()
         lam, vg, gradp, eps_p = self._gas_at_parcels()
         slip = np.linalg.norm(vg - p.v, axis=1)
         D = self.drag(1.0 - eps_p, slip, p.d, gas.density, gas.viscosity, p.rho, par.eps_cp)
@@ -298,10 +308,11 @@ class Simulation:
             tau_p = (self.stress.tau(eps_p) if self.phi is None
                      else self.interp.value(self.phi, p.cell, lam))
             v_star = self.friction.apply(v_star, tau_p, eps_p, p.rho, D, dt)
-        # what the parcels received from the gas this step, deposited where they were
-        beta = self.proj.deposit(m * D, p, lam=lam, filtered=self.filtered)
-        # the gas feels -beta v_g + (beta v_p): drag implicit in the gas too
-        f_p = self.proj.deposit((m * D)[:, None] * v_star, p, lam=lam, filtered=self.filtered)
+        # what the parcels received from the gas this step, deposited where they were; the gas
+        # feels -beta v_g + (beta v_p): drag implicit in the gas too
+        mD = m * D
+        beta, f_p = self.proj.deposit_fields([mD, mD[:, None] * v_star], p, lam=lam,
+                                             filtered=self.filtered)
         self.timing["coupling"] += _time.perf_counter() - tic
         tic = _time.perf_counter()
         p.v = v_star
@@ -336,10 +347,11 @@ class Simulation:
             self._frictional_step(dt)
         tic = _time.perf_counter()
         self.gas.roll_eps_g()
-        self.deposit_eps()
         p = self.parcels
-        j_p = self.proj.deposit(p.volume()[:, None] * p.v, p, lam=self.barycentric(),
-                                filtered=self.filtered)
+        vol = p.volume()
+        eps, j_p = self.proj.deposit_fields([vol, vol[:, None] * p.v], p, lam=self.barycentric(),
+                                            filtered=self.filtered)
+        self._set_eps(eps)
         self.gas.set_coupling(beta=beta.x.array, f_p=f_p.x.array, j_p=j_p.x.array)
         self.timing["coupling"] += _time.perf_counter() - tic
         tic = _time.perf_counter()

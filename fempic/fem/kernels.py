@@ -224,24 +224,29 @@ def gather_grad(arr, dofs, A, cells, lam, degree, out):
     ea = np.array([1, 0, 0, 2, 1, 1, 0, 0, 0])        # edge end points, 2D then 3D order
     eb = np.array([2, 2, 1, 3, 3, 2, 3, 2, 1])
     off = 0 if d == 2 else 3
+    if degree == 0:
+        out[:] = 0.0
+        return
+    if degree == 1:                                    # grad l_k = A[c, k]: no basis to build
+        for p in range(n):
+            c = cells[p]
+            for b in range(bs):
+                for j in range(g):
+                    s = 0.0
+                    for k in range(nk):
+                        s += arr[dofs[c, k], b] * A[c, k, j]
+                    out[p, b, j] = s
+        return
     for p in range(n):
         c = cells[p]
-        if degree == 0:
+        for i in range(nv):
+            f = 4.0 * lam[p, i] - 1.0
             for j in range(g):
-                gphi[0, j] = 0.0
-        elif degree == 1:
-            for k in range(nk):
-                for j in range(g):
-                    gphi[k, j] = A[c, k, j]
-        else:
-            for i in range(nv):
-                f = 4.0 * lam[p, i] - 1.0
-                for j in range(g):
-                    gphi[i, j] = f * A[c, i, j]
-            for e in range(nk - nv):
-                ia, ib = ea[off + e], eb[off + e]
-                for j in range(g):
-                    gphi[nv + e, j] = 4.0 * (lam[p, ia] * A[c, ib, j] + lam[p, ib] * A[c, ia, j])
+                gphi[i, j] = f * A[c, i, j]
+        for e in range(nk - nv):
+            ia, ib = ea[off + e], eb[off + e]
+            for j in range(g):
+                gphi[nv + e, j] = 4.0 * (lam[p, ia] * A[c, ib, j] + lam[p, ib] * A[c, ia, j])
         for b in range(bs):
             for j in range(g):
                 s = 0.0

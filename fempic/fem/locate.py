@@ -211,7 +211,15 @@ class Locator:
         return cells
 
     def track(self, x0, x1, cells0):
-        """Follow the segments x0 -> x1 (x0 in cells0) through the cells; see TrackResult.
+        """Follow the segments x0 -> x1 (x0 in cells0) through the cells; see TrackResult."""
+        x0 = np.ascontiguousarray(x0, dtype=np.float64)
+        x1 = np.ascontiguousarray(x1, dtype=np.float64)
+        return self.track_result(x0, x1, *self.track_status(x0, x1, cells0))
+
+    def track_status(self, x0, x1, cells0):
+        """(status, cell, t, facet) of the segments x0 -> x1: status ARRIVED, HIT, PARTITION or
+        LOST; cell the cell reached (ARRIVED) or left last; t the fraction travelled (1 where
+        it arrived); facet the exit facet.
 
         The walk along each segment is fempic.fem.kernels.track; the bounding-box tree
         (dolfinx) takes the rare segments it cannot finish: a start point the walk from cells0
@@ -220,7 +228,6 @@ class Locator:
         cg, tol = self.cg, self.tol
         x0 = np.ascontiguousarray(x0, dtype=np.float64)
         x1 = np.ascontiguousarray(x1, dtype=np.float64)
-        n, g = x0.shape
         cells0 = np.ascontiguousarray(cells0, dtype=np.int32)
         status, cell, t, facet = kernels.track(cg.Ab, cg.neighbour, cg.nbr_rank, x0, x1,
                                                cells0, tol, self.max_track_steps, 32)
@@ -241,10 +248,17 @@ class Locator:
             found = self.search(x1[act])
             cell[act] = found
             status[act] = np.where(found >= 0, ARRIVED, LOST)
+        t[status == ARRIVED] = 1.0
+        return status, cell, t, facet
+
+    def track_result(self, x0, x1, status, cell, t, facet):
+        """The TrackResult of segments whose track_status is given (a subset may be passed:
+        the rows of x0, x1 and the status arrays agree)."""
+        cg = self.cg
+        n, g = x0.shape
         arr = status == ARRIVED
-        t[arr] = 1.0
         last = cell.copy()
-        cell[~arr] = -1
+        cell = np.where(arr, cell, -1).astype(np.int32)
         ended = np.flatnonzero((status == HIT) | (status == PARTITION))
         x_hit = x1.copy()
         x_hit[ended] = x0[ended] + t[ended, None] * (x1[ended] - x0[ended])

@@ -109,28 +109,42 @@ class Projector(Model):
         """Density per unit volume of the per-parcel quantity values (N,) or (N, k).
 
         Returns a P1 Function (scalar), or a vector P1 Function for (N, k) values."""
+        return self.deposit_fields([values], parcels, lam=lam, filtered=filtered)[0]
+
+    def deposit_fields(self, parts, parcels, lam=None, filtered=False):
+        """The densities of several per-parcel quantities in one pass over the parcels: parts
+        is a list of (N,) or (N, k) arrays; returns a list of P1 Functions, scalar for (N,) and
+        vector (k components) for (N, k)."""
         lam = self._lam(parcels, lam)
-        values = np.asarray(values, dtype=np.float64)
-        if values.shape[0] != len(parcels):
-            raise ValueError(f"Projector.deposit: {values.shape[0]} values for {len(parcels)} "
-                             "parcels")
-        acc = self._sums(values.reshape(len(parcels), -1), parcels.cell, lam)
-        out = []
+        n = len(parcels)
+        cols = [np.asarray(v, dtype=np.float64).reshape(n, -1) for v in parts]
+        for v, part in zip(cols, parts):
+            if np.shape(part)[0] != n:
+                raise ValueError(f"Projector.deposit: {np.shape(part)[0]} values for {n} "
+                                 "parcels")
+        acc = self._sums(np.hstack(cols) if len(cols) > 1 else cols[0], parcels.cell, lam)
+        scalars = []
         for k in range(acc.shape[1]):
             f = fem.Function(self.Q1)
             f.x.array[:] = acc[:, k]
             compat.scatter_reverse_add(f)
             f.x.array[:] /= self.depth * self.m
             compat.scatter_forward(f)
-            out.append(self.filter(f) if filtered else f)
-        if values.ndim == 1:
-            return out[0]
-        V1, perm = self.vector_space(values.shape[1])
-        u = fem.Function(V1)
-        arr = u.x.array.reshape(-1, values.shape[1])
-        for k, f in enumerate(out):
-            arr[perm, k] = f.x.array
-        return u
+            scalars.append(self.filter(f) if filtered else f)
+        out, j = [], 0
+        for part, v in zip(parts, cols):
+            k = v.shape[1]
+            if np.ndim(part) == 1:
+                out.append(scalars[j])
+            else:
+                V1, perm = self.vector_space(k)
+                u = fem.Function(V1)
+                arr = u.x.array.reshape(-1, k)
+                for i in range(k):
+                    arr[perm, i] = scalars[j + i].x.array
+                out.append(u)
+            j += k
+        return out
 
     def eps_p(self, parcels, lam=None, filtered=None):
         """Parcel volume fraction eps_p = sum_p phi_i V_p / (D m_i) (filtered if length > 0)."""

@@ -114,11 +114,22 @@ class Parcels:
             raise ValueError(f"Parcels.remove: mask must be a bool array of shape ({len(self)},),"
                              f" got {mask.dtype} {mask.shape}")
         gone = self.take(mask)
+        if not len(gone):
+            return gone
         keep = ~mask
         for k in _BASE:
             setattr(self, k, getattr(self, k)[keep])
         self.extra = {k: a[keep] for k, a in self.extra.items()}
         return gone
+
+    def sort_by_cell(self):
+        """Reorder the parcels by cell index (a stable sort), so that the per-parcel loops over
+        cell data and nodal fields walk memory in order; returns the permutation applied."""
+        order = np.argsort(self.cell, kind="stable")
+        for k in _BASE:
+            setattr(self, k, getattr(self, k)[order])
+        self.extra = {k: a[order] for k, a in self.extra.items()}
+        return order
 
     def extend(self, other):
         """Append the parcels of `other` (same gdim and extra fields), keeping their ids."""

@@ -122,22 +122,28 @@ class RestitutionWalls(Model):
         cg = locator.cg
         n, g = parcels.x.shape
         res = WallResult.empty(n, g)
-        todo = np.arange(n)             # parcels still moving, and for each of them:
-        X0 = np.asarray(x_old, dtype=np.float64)     # segment start (inside, in cell C0)
-        X1 = parcels.x.copy()                        # segment end
-        C0 = parcels.cell.copy()
-        LN = np.zeros((n, g))                        # outward normal of its last wall hit
+        x_old = np.ascontiguousarray(x_old, dtype=np.float64)
+        # round 0 for all: most parcels arrive in a cell, the rest (a few) go on below
+        st0, cell0, t0, facet0 = locator.track_status(x_old, parcels.x, parcels.cell)
+        ok = st0 == ARRIVED
+        todo = np.flatnonzero(~ok)      # parcels still moving, and for each of them:
+        X0 = x_old[todo]                             # segment start (inside, in cell C0)
+        X1 = parcels.x[todo]                         # segment end
+        C0 = parcels.cell[todo]
+        LN = np.zeros((todo.size, g))                # outward normal of its last wall hit
+        np.copyto(parcels.cell, cell0, where=ok)
         lost = []
         for rnd in range(self.max_rounds):
             if todo.size == 0:
                 break
-            tr = locator.track(X0, X1, C0)
+            if rnd == 0:
+                tr = locator.track_result(X0, X1, st0[todo], cell0[todo], t0[todo],
+                                          facet0[todo])
+            else:
+                tr = locator.track(X0, X1, C0)
             st = tr.status
             ok = st == ARRIVED
-            if rnd == 0:                             # parcels.x already holds X1
-                np.copyto(parcels.cell, tr.cell, where=ok)
-            else:
-                parcels.x[todo[ok]], parcels.cell[todo[ok]] = X1[ok], tr.cell[ok]
+            parcels.x[todo[ok]], parcels.cell[todo[ok]] = X1[ok], tr.cell[ok]
             # segments that left the local cells through a facet shared with another rank
             part = st == PARTITION
             ip = todo[part]
