@@ -4,7 +4,8 @@ side by side with another checkout of fempic.
 One measurement: `Simulation(case)`, `--warmup` steps (compiled kernels loaded, factorisations
 and preconditioners built, forms compiled), then `--steps` steps timed; the seconds per step of
 each phase come from `Simulation.timing` (gas, parcels, coupling).  The first-call cost of the
-compiled kernels (numba: compiled once per machine, then loaded from its cache) is reported as
+compiled kernels (numba: compiled once per machine, then loaded from its cache; point
+NUMBA_CACHE_DIR at an empty directory to time a first compile) is reported as
 `kernels_first_call_s` when this checkout has them.
 
     python benchmarks/step.py [--case demos/cases/cylinder_small.toml] [--set K=V ...]
@@ -37,8 +38,9 @@ def measure(case_path, overrides, steps, warmup):
     first = None
     try:
         from fempic.fem import kernels
+        from fempic.models import stress
         if Path(kernels.__file__).resolve().parents[2] == Path(fempic.__file__).resolve().parents[1]:
-            first = kernels.compile_all()
+            first = kernels.compile_all() + stress.compile_kernels()
     except ImportError:                       # a checkout without compiled kernels
         pass
     case = load_case(case_path, overrides)

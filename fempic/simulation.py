@@ -183,7 +183,7 @@ class Simulation:
         self._lam = None      # (positions array, their barycentric coordinates)
         self.filtered = self.proj.length > 0
         self.stats = {"wall_hits": 0, "reverted": 0, "migrated": 0, "packing_iterations": 0,
-                      "frictional_iterations": 0}
+                      "frictional_iterations": 0, "feed_replaced": 0}
         self._fill()
         self.deposit_eps()
         self.gas.roll_eps_g()
@@ -233,11 +233,23 @@ class Simulation:
         par = self.case.particles
         new = self.parcels.empty_like()
         new.add(x, v, par.diameter, par.density, par.per_parcel, cell=np.full(len(x), -1, np.int32))
-        res = migration_flags(new, self.cg)
-        mig = migrate(new, res, self.cg, self.comm, locator=self.locator)
-        n_out = self.comm.allreduce(len(mig.unclaimed))
+        mig = migrate(new, migration_flags(new, self.cg), self.cg, self.comm,
+                      locator=self.locator)
+        # a fed parcel within round-off of a wall or of the inlet that no rank's cells claim is
+        # moved a little further in (towards the feed band's centre) and placed again
+        for attempt in range(3):
+            n_out = self.comm.allreduce(len(mig.unclaimed))
+            if not n_out or count_unclaimed_as_outside:
+                break
+            retry = mig.unclaimed
+            retry.x = self.feed.pull_inside(retry.x, 1e-6 * 100.0 ** attempt)
+            mig = migrate(retry, migration_flags(retry, self.cg), self.cg, self.comm,
+                          locator=self.locator)
+            new.extend(retry)
+            self.stats["feed_replaced"] += n_out - self.comm.allreduce(len(mig.unclaimed))
         if n_out and not count_unclaimed_as_outside:
-            raise MassBalanceError(f"{n_out} fed parcels were placed outside the domain")
+            raise MassBalanceError(f"{n_out} fed parcels were placed outside the domain (and "
+                                   "still after moving them towards the feed band's centre)")
         n_new = self.comm.allreduce(len(new))
         self.ledger.inject(n_new, self.comm.allreduce(float(new.mass().sum())))
         self.parcels.extend(new)

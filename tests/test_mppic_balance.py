@@ -64,3 +64,30 @@ def test_flowing_run_conserves_parcels_and_exits_only_through_the_orifice():
     assert np.all(sim.locator.search(p.x) >= 0)
     assert np.all(np.abs(p.x[:, 0]) <= W / 2 + 1e-12)
     assert np.all((p.x[:, 1] >= -HO - 1e-12) & (p.x[:, 1] <= H + HF + 1e-12))
+
+
+def test_fed_parcels_on_the_walls_and_the_inlet_are_all_placed():
+    """The feed's parcels sit within round-off of the side walls and of the inlet (the feed
+    band's edges): 2e5 parcels placed at x = +-W/2 and y = inlet, each displaced by up to
+    1e-12 m either way (outside the mesh by round-off for half of them).  Every one must end
+    in a cell and be booked: injected = inside, exactly, in parcels (a fed parcel that no
+    rank's cells claim is moved towards the band's centre by 1e-6 of its distance to it,
+    ~10 nm here, and placed again); none may be lost."""
+    comm = MPI.COMM_WORLD
+    sim = Simulation(load_case("demos/cases/cylinder_small.toml", OVERRIDES), comm=comm)
+    n0 = sim.mass_balance()["parcels"]["inside"]
+    rng = np.random.default_rng(3)
+    n = 200_000 if comm.rank == 0 else 0
+    top = H + HF
+    side = rng.integers(0, 3, n)                 # left wall, right wall, inlet
+    x = np.empty((n, 2))
+    x[:, 0] = np.where(side == 0, -W / 2, np.where(side == 1, W / 2, rng.uniform(-W / 2, W / 2, n)))
+    x[:, 1] = np.where(side == 2, top, rng.uniform(H, top, n))
+    x += rng.uniform(-1e-12, 1e-12, x.shape)
+    placed = sim._inject(x, np.zeros_like(x))
+    bal = sim.mass_balance()
+    assert placed == comm.allreduce(n)
+    assert bal["parcels"]["inside"] == n0 + placed and bal["parcels"]["lost"] == 0
+    assert np.all(sim.parcels.cell >= 0)
+    assert np.all(sim.locator.inside(sim.parcels.x, sim.parcels.cell) |
+                  (sim.locator.locate(sim.parcels.x, sim.parcels.cell) >= 0))

@@ -59,6 +59,7 @@ import math
 import numpy as np
 import ufl
 from dolfinx import fem
+from numba import njit
 from mpi4py import MPI
 from petsc4py import PETSc
 
@@ -332,18 +333,26 @@ class CoulombPlastic(_FrictionBase):
         T0 = compat.tensor_space(mesh, 0, "DG")
         S0 = compat.scalar_space(mesh, 0, "DG")
         self.gamma, self.lam = fem.Function(T0), fem.Function(T0)
-        self._devD, self._tau = fem.Function(T0), fem.Function(S0)
-        self._e_devD = compat.expression(ufl.dev(ufl.sym(ufl.grad(self.u))), T0)
+        self._tau = fem.Function(S0)
         self._e_tau = compat.expression(self.sin_phi * self._yield_pressure(), S0)
         self._r = fem.Constant(mesh, PETSc.ScalarType(1.0))
         u, w = ufl.TrialFunction(self.V), ufl.TestFunction(self.V)
         Dw = ufl.sym(ufl.grad(w))
         self._a = compat.form(2.0 * self._r * ufl.inner(ufl.dev(ufl.sym(ufl.grad(u))), Dw)
                               * self._dx)
-        self._L = compat.form(2.0 * ufl.inner(self._r * self.gamma - self.lam, Dw) * self._dx)
         self._n_own = mesh.topology.index_map(mesh.topology.dim).size_local
         self.h = (proj.total_m / mesh.comm.allreduce(self._n_own)) ** (1.0 / gd)
         self._vol = compat.cell_volumes(mesh)[:self._n_own]
+        # the cellwise part of each iteration (dev D(u), the shrinkage, the multiplier, the
+        # right-hand side 2 int (r gamma - lambda) : D(w)) is one compiled pass over the cells
+        cgeo = proj.cg
+        self._vdofs = np.ascontiguousarray(compat.cell_dofs(self.V)[:cgeo.n_cells],
+                                           dtype=np.int32)
+        self._dg = np.ascontiguousarray(compat.cell_dofs(T0)[:cgeo.n_cells, 0],
+                                        dtype=np.int32)
+        self._dgs = np.ascontiguousarray(compat.cell_dofs(S0)[:cgeo.n_cells, 0],
+                                         dtype=np.int32)
+        self._A_bary = cgeo.A
         if self.mu_wall is not None:
             self.bcs = []
             self._wall_nodes()
@@ -393,17 +402,8 @@ class CoulombPlastic(_FrictionBase):
         """The slip and multiplier updates of (C3) from the current u, tau_w the wall yield
         stress per node; returns the squared residual and slip norms sum_b M_b |.|^2 (owned
         nodes)."""
-        gd = self.gdim
-        ub = self.u.x.array.reshape(-1, gd)[self._wb]
-        n = self._nb
-        ut = ub - np.einsum("bi,bi->b", ub, n)[:, None] * n
-        xi = ut + self._mub / rb
-        mag = np.linalg.norm(xi, axis=1)
-        self._sb = np.maximum(0.0, 1.0 - tau_w / np.maximum(rb * mag, 1e-300))[:, None] * xi
-        res = ut - self._sb
-        self._mub += rb * res
-        return (float(self._Mb @ np.einsum("bi,bi->b", res, res)),
-                float(self._Mb @ np.einsum("bi,bi->b", ut, ut)))
+        return _wall_nodes_step(self.u.x.array.reshape(-1, self.gdim), self._wb, self._nb,
+                                self._Mb, tau_w, rb, self._sb, self._mub)
 
     def reset(self):
         """Forget the warm start (gamma = lambda = 0, and the wall slip and its multiplier):
@@ -414,15 +414,6 @@ class CoulombPlastic(_FrictionBase):
         if self.mu_wall is not None:
             self._sb[:] = 0.0
             self._mub[:] = 0.0
-
-    @staticmethod
-    def _norm(a):
-        """|A| = sqrt(2 A:A) per cell of a (n, gdim, gdim) array."""
-        return np.sqrt(2.0 * np.einsum("cij,cij->c", a, a))
-
-    def _l2_sq(self, a):
-        """int |A|^2 dx over the owned cells, summed over ranks."""
-        return self.mesh.comm.allreduce(float(self._vol @ self._norm(a[:self._n_own]) ** 2))
 
     def solve(self, rho_w, j_w, p, dt):
         """u of (C1) from nodal rho_w, j_w and the frictional pressure p; returns (u, u_hat)."""
@@ -439,8 +430,16 @@ class CoulombPlastic(_FrictionBase):
         wall = self.mu_wall is not None and self._has_wall
         rb = r / self.h
         tau_w = self._wall_yield() if wall else None
+        gamma = self.gamma.x.array.reshape(-1, gd, gd)
+        lam = self.lam.x.array.reshape(-1, gd, gd)
+        u = self.u.x.array.reshape(-1, gd)
+        n_own = self._n_own
+        sums, total = np.zeros(5), np.zeros(5)
         for it in range(1, self.max_it + 1):
-            compat.assemble_vector(self._L, b)
+            with b.localForm() as loc:
+                rhs = loc.array.reshape(-1, gd)
+                _rhs_cells(self._vdofs, self._dg, self._A_bary, self._vol, gamma, lam, r,
+                           n_own, rhs)
             compat.ghost_update_add(b)
             with b.localForm() as loc:
                 loc.array[:] += base.ravel()
@@ -448,25 +447,126 @@ class CoulombPlastic(_FrictionBase):
                     rhs = loc.array.reshape(-1, gd)
                     rhs[self._wb] += (self._Mb * rb)[:, None] * (self._sb - self._mub / rb)
             self._linear_solve(b)
-            self._devD.interpolate(self._e_devD)
-            D = self._devD.x.array.reshape(-1, gd, gd)
-            xi = D + self.lam.x.array.reshape(-1, gd, gd) / r
-            shrink = np.maximum(0.0, 1.0 - tau / np.maximum(r * self._norm(xi), 1e-300))
-            g = shrink[:, None, None] * xi
-            res = D - g
-            change = g - self.gamma.x.array.reshape(-1, gd, gd)
-            self.gamma.x.array[:] = g.ravel()
-            self.lam.x.array[:] += r * res.ravel()
-            # both ADMM residuals: the primal D - gamma, and the dual one, the change of gamma
-            # (where tau_y = 0, gamma = D + lambda / r makes the primal one vanish at once
-            # while u still carries the penalty's viscosity r from the last iterate)
-            scale = self.tol ** 2 * max(self._l2_sq(D), 1e-300)
-            done = self._l2_sq(res) <= scale and self._l2_sq(change) <= scale
+            # dev D(u), the shrinkage of xi = dev D + lambda / r onto |gamma| <= tau_y / r, the
+            # multiplier's update, and both ADMM residuals' integrals (the primal D - gamma,
+            # and the dual one, the change of gamma: where tau_y = 0, gamma = D + lambda / r
+            # makes the primal one vanish at once while u still carries the penalty's
+            # viscosity r from the last iterate)
+            sums[:3] = _shrink_cells(u, self._vdofs, self._dg, self._dgs, self._A_bary,
+                                     self._vol, tau, gamma, lam, r, n_own)
+            sums[3:] = self._wall_step(rb, tau_w) if wall else 0.0
+            comm.Allreduce(sums, total)
+            D2, res2, change2, w_res, w_ut = total
+            scale = self.tol ** 2 * max(D2, 1e-300)
+            done = res2 <= scale and change2 <= scale
             if wall:            # the wall slip has converged too (relative, in its own norm)
-                w_res, w_ut = (comm.allreduce(v) for v in self._wall_step(rb, tau_w))
                 done = done and w_res <= self.tol ** 2 * max(w_ut, 1e-300)
             if done:
                 break
         self.iterations = it
         return self.u, jw / rho_f[:, None]
 
+
+# ----------------------------------------------------------------------------------------------
+# Kernels of the augmented-Lagrangian iterations (CoulombPlastic.solve), one pass over the cells
+# ----------------------------------------------------------------------------------------------
+
+@njit(cache=True)
+def _shrink_cells(u, vdofs, dg, dgs, A, vol, tau, gamma, lam, r, n_own):
+    """Per owned cell c (P1 velocity u: grad u = sum_k u_k (x) grad l_k, constant in c):
+    D = dev sym grad u; xi = D + lambda / r; gamma = max(0, 1 - tau_y / (r |xi|)) xi;
+    lambda += r (D - gamma), |A| = sqrt(2 A:A).  Returns the integrals of |D|^2, |D - gamma|^2
+    and |gamma - gamma_old|^2 over the owned cells."""
+    gd = u.shape[1]
+    nv = vdofs.shape[1]
+    G = np.empty((gd, gd))
+    D = np.empty((gd, gd))
+    sD = sres = sch = 0.0
+    for c in range(n_own):
+        for i in range(gd):
+            for j in range(gd):
+                s = 0.0
+                for k in range(nv):
+                    s += u[vdofs[c, k], i] * A[c, k, j]
+                G[i, j] = s
+        tr = 0.0
+        for i in range(gd):
+            tr += G[i, i]
+        for i in range(gd):
+            for j in range(gd):
+                D[i, j] = 0.5 * (G[i, j] + G[j, i])
+            D[i, i] -= tr / gd
+        q = dg[c]
+        xi2 = 0.0
+        for i in range(gd):
+            for j in range(gd):
+                x = D[i, j] + lam[q, i, j] / r
+                xi2 += x * x
+        mag = np.sqrt(2.0 * xi2)
+        shrink = max(0.0, 1.0 - tau[dgs[c]] / max(r * mag, 1e-300))
+        d2 = res2 = ch2 = 0.0
+        for i in range(gd):
+            for j in range(gd):
+                g = shrink * (D[i, j] + lam[q, i, j] / r)
+                res = D[i, j] - g
+                ch = g - gamma[q, i, j]
+                gamma[q, i, j] = g
+                lam[q, i, j] += r * res
+                d2 += D[i, j] * D[i, j]
+                res2 += res * res
+                ch2 += ch * ch
+        sD += vol[c] * 2.0 * d2
+        sres += vol[c] * 2.0 * res2
+        sch += vol[c] * 2.0 * ch2
+    return sD, sres, sch
+
+
+@njit(cache=True)
+def _rhs_cells(vdofs, dg, A, vol, gamma, lam, r, n_own, rhs):
+    """rhs = 2 int (r gamma - lambda) : sym grad w dx over the owned cells, P1 test functions
+    w = l_i e_k: rhs[i, k] = sum_c vol_c sum_j (M_kj + M_jk) grad l_i[j], M = r gamma - lambda
+    (this rank's share; the caller adds the ghosts' to their owners)."""
+    gd = rhs.shape[1]
+    nv = vdofs.shape[1]
+    rhs[:] = 0.0
+    for c in range(n_own):
+        q = dg[c]
+        for i in range(nv):
+            node = vdofs[c, i]
+            for k in range(gd):
+                s = 0.0
+                for j in range(gd):
+                    s += (r * (gamma[q, k, j] + gamma[q, j, k])
+                          - (lam[q, k, j] + lam[q, j, k])) * A[c, i, j]
+                rhs[node, k] += vol[c] * s
+
+
+@njit(cache=True)
+def _wall_nodes_step(u, wb, nb, Mb, tau_w, rb, sb, mub):
+    """(C3) at the wall nodes b: u_t = P_b u_b, xi = u_t + mu_b / r_b, s_b = max(0, 1 - tau_w /
+    (r_b |xi|)) xi, mu_b += r_b (u_t - s_b) (sb, mub updated in place); returns
+    sum_b M_b |u_t - s_b|^2 and sum_b M_b |u_t|^2."""
+    gd = u.shape[1]
+    ut = np.empty(gd)
+    res2 = ut2 = 0.0
+    for a in range(wb.shape[0]):
+        node = wb[a]
+        un = 0.0
+        for i in range(gd):
+            un += u[node, i] * nb[a, i]
+        mag2 = 0.0
+        for i in range(gd):
+            ut[i] = u[node, i] - un * nb[a, i]
+            x = ut[i] + mub[a, i] / rb
+            mag2 += x * x
+        f = max(0.0, 1.0 - tau_w[a] / max(rb * np.sqrt(mag2), 1e-300))
+        r2 = t2 = 0.0
+        for i in range(gd):
+            sb[a, i] = f * (ut[i] + mub[a, i] / rb)
+            res = ut[i] - sb[a, i]
+            mub[a, i] += rb * res
+            r2 += res * res
+            t2 += ut[i] * ut[i]
+        res2 += Mb[a] * r2
+        ut2 += Mb[a] * t2
+    return res2, ut2

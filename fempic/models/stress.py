@@ -207,3 +207,13 @@ def _eps_of_tau(tau, guess, p_s, beta, zeta, eps_cp, eps_s, tau_s, tol, max_it, 
                     hi - lo <= 4.0 * (np.nextafter(hh, np.inf) - hh):
                 break
         out[j] = x
+
+
+def compile_kernels() -> float:
+    """Compile (or load from numba's cache) the kernels above; the seconds it took."""
+    import time
+    t0 = time.perf_counter()
+    hc = HarrisCrighton(100.0, 3.0, 1e-7, 0.6)
+    hc.eps_of_tau(hc.tau(np.array([0.3, 0.59999])))
+    hc.dtau(np.array([0.3]))
+    return time.perf_counter() - t0

@@ -66,6 +66,15 @@ class SiloFeed:
         vmean[total[1] == 0] = 0.0
         return missing, vmean
 
+    def pull_inside(self, x, fraction):
+        """Points moved the fraction of their distance towards the band's centre (for a fed
+        parcel that lies within round-off of a wall or of the inlet)."""
+        centre = np.zeros(self.gdim)
+        centre[0], centre[1] = 0.5 * (self.x0 + self.x1), 0.5 * (self.y0 + self.y1)
+        if self.gdim == 3:
+            centre[2] = 0.5 * self.depth
+        return x + fraction * (centre - x)
+
     def inject(self, x, v, vol, comm, budget=None):
         """Positions and velocities of the parcels to add on this rank (rank 0 injects all).
 
