@@ -10,10 +10,10 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.fempic-installed
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-DEB_PACKAGES := python3-dolfinx-real python3-gmsh python3-petsc4py python3-mpi4py \
+DEB_PACKAGES := python3-dolfinx-real python3-gmsh python3-petsc4py python3-mpi4py python3-numba \
 	python3-meshio python3-scipy python3-matplotlib python3-tqdm python3-hypothesis \
 	python3-pytest python3-venv gmsh
-IMPORTS := import dolfinx, gmsh, petsc4py, mpi4py, meshio, scipy, matplotlib, tqdm, hypothesis, pytest
+IMPORTS := import dolfinx, gmsh, petsc4py, mpi4py, numba, meshio, scipy, matplotlib, tqdm, hypothesis, pytest
 
 # Open MPI refuses to run as root without these (CI runs as root).
 export OMPI_ALLOW_RUN_AS_ROOT := 1
