@@ -53,7 +53,7 @@ if comm.rank == 0:
 # lower corners.  fempic's reduced case shows neither the cap nor the separation zone yet
 # (docs/paper-comparison.md gives the numbers and the likely reasons).
 
-summary = run_case(case, args.out, comm=comm)
+summary = run_case(case, args.out, comm=comm, overwrite=True)
 
 if comm.rank == 0:
     print(format_summary(summary, args.out))

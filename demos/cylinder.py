@@ -79,7 +79,7 @@ if comm.rank == 0:
 # `run_case` samples the parcels like the rig's camera (1000 frames per second), detects when
 # the discharge became quasi-steady and averages only what follows.
 
-summary = run_case(case, args.out, comm=comm)
+summary = run_case(case, args.out, comm=comm, overwrite=True)
 
 # ## Observables
 #

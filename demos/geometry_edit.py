@@ -134,7 +134,7 @@ if not args.mesh_only:
         if comm.rank == 0:
             print(f"\n== {name}: L = {case.obstacle.size * 1e3:g} mm at y = "
                   f"{case.obstacle.center_y * 1e3:g} mm, t_end = {case.time.end:g} s")
-        results[name] = run_case(case, out / name, comm=comm)
+        results[name] = run_case(case, out / name, comm=comm, overwrite=True)
         if comm.rank == 0:
             print(format_summary(results[name], out / name))
 

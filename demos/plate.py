@@ -60,7 +60,7 @@ if comm.rank == 0:
 # Mesh (refined at the plate's edges by the distance field of docs/geometry.md), parcels, the
 # time loop and the camera-like sampling are those of demos/cylinder.py.
 
-summary = run_case(case, args.out, comm=comm)
+summary = run_case(case, args.out, comm=comm, overwrite=True)
 
 # ## Results and the paper
 #

@@ -27,4 +27,10 @@ if not _os.environ.get("FEMPIC_VERBOSE"):
 # need it
 _os.environ.setdefault("NUMBA_DISABLE_ERROR_MESSAGE_HIGHLIGHTING", "1")
 
+# the mesh partition (PT-SCOTCH, called by dolfinx when a mesh is distributed) depends on
+# thread timing when SCOTCH runs threaded: one run in six on 2 ranks gets another partition.
+# With one thread it is the same in every run, so a 2-rank run repeats bit for bit and its
+# checkpoint fits the restarted run's mesh.  SCOTCH reads this when it is called.
+_os.environ.setdefault("SCOTCH_PTHREAD_NUMBER", "1")
+
 __version__ = "0.2.0"

@@ -39,12 +39,19 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
+import os
 import sys
 import tomllib
 from pathlib import Path
 from typing import Any, Sequence
 
 from fempic.case import CaseError, load_case
+from fempic.errors import RunInterrupted, SolverError
+from fempic.observe.measured import MeasuredDataError
+
+#: errors of the user's input: exit status 2 with the message, no traceback
+BAD_INPUT = (CaseError, MeasuredDataError)
 
 #: dotted keys varied by `fempic sensitivity` when --params is not given (paper Fig. 10)
 SENSITIVITY_DEFAULT = ("particles.eps_cp", "stress.p_s", "stress.beta", "walls.r_n", "walls.r_t")
@@ -82,6 +89,17 @@ def _names(text: str) -> list[str]:
     return [k.strip() for k in text.split(",") if k.strip()]
 
 
+def _floats(text: str) -> list[float]:
+    """"0.05, 0.085" -> [0.05, 0.085]; anything else is a usage error naming the value."""
+    try:
+        out = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected numbers Y1,Y2,... (m)") from None
+    if not out or not all(map(math.isfinite, out)):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected finite numbers Y1,Y2,... (m)")
+    return out
+
+
 def _floats_pair(text: str) -> tuple[float, float]:
     try:
         a, b = (float(p) for p in text.split(","))
@@ -102,6 +120,8 @@ def _add_common(p: argparse.ArgumentParser, case_required: bool = True, out: boo
     if out:
         p.add_argument("--out", type=Path, default=None, metavar="DIR",
                        help="output directory (default: results/<case name>[-<command>])")
+    p.add_argument("--verbose", action="store_true",
+                   help="show the form compiler's and gmsh's output")
 
 
 def _add_measured(p: argparse.ArgumentParser, required: bool = True):
@@ -111,9 +131,13 @@ def _add_measured(p: argparse.ArgumentParser, required: bool = True):
     p.add_argument("--piv-offset", type=_floats_pair, default=None, metavar="X0,Y0",
                    help="PIVlab only: rig coordinates (m) of the image origin")
     p.add_argument("--piv-scale", type=float, default=None, metavar="S",
-                   help="PIVlab only: metres per image unit (px), when uncalibrated")
-    p.add_argument("--piv-flip-y", action="store_true",
-                   help="PIVlab only: image y points down (rig y = Y0 - S*y_img)")
+                   help="PIVlab only: metres per pixel, for an uncalibrated export in [px]")
+    p.add_argument("--piv-frame-dt", type=float, default=None, metavar="DT",
+                   help="PIVlab only: seconds between the two frames of a pair, for an "
+                        "uncalibrated export in [px/frame]")
+    p.add_argument("--piv-flip-y", action=argparse.BooleanOptionalAction, default=True,
+                   help="PIVlab only: the image's y points down, rig y = Y0 - S y_img "
+                        "(default; --no-piv-flip-y: rig y = Y0 + S y_img)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -128,10 +152,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p, case_required=False, out=False)
     p.add_argument("-o", "--output", type=Path, required=True, metavar="FILE.msh",
                    help="the .msh file to write")
-    p.add_argument("--verbose", action="store_true", help="show gmsh's output")
 
     p = sub.add_parser("run", help="run a simulation (also under mpirun -n N)")
     _add_common(p)
+    p.add_argument("--restart", type=Path, default=None, metavar="DIR",
+                   help="continue the run whose checkpoint is in DIR (its outputs go on there); "
+                        "--set time.end=T extends it")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the outputs of an earlier run in --out")
+    p.add_argument("--strict", action="store_true",
+                   help="stop (exit 3) at the first step whose solves did not all converge")
 
     p = sub.add_parser("synthesize", help="run the case with named effects switched on and "
                                           "sample it as the rig's camera would")
@@ -157,7 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--candidates", type=_names,
                    default=None, metavar="N1,N2,...",
                    help="effect names to try as causes (default: every one that applies)")
-    p.add_argument("--hold-out", type=lambda s: [float(v) for v in s.split(",") if v.strip()],
+    p.add_argument("--hold-out", type=_floats,
                    default=None, metavar="Y1,Y2,...",
                    help="heights (m) of the measured lines the fit must not use (default: every "
                         "second line; with one line, m_dot)")
@@ -221,8 +251,13 @@ def _cmd_mesh(args) -> int:
 
 
 def _cmd_run(args) -> int:
-    from fempic.run import run_case
-    run_case(args.case, args.out)
+    from mpi4py import MPI
+    from fempic.run import format_summary, run_case
+    out = args.restart if args.restart is not None and args.out_given is None else args.out
+    summary = run_case(args.case, out, overwrite=args.overwrite, restart=args.restart,
+                       strict=args.strict)
+    if MPI.COMM_WORLD.rank == 0 and "k_detail" in summary:
+        print(format_summary(summary, out))
     return 0
 
 
@@ -236,32 +271,90 @@ _DISPATCH = {
 }
 
 
+def _measured_data(args):
+    """The measured data a command was given, read and sampled at the case's lines (a CSV, or
+    PIVlab exports), or None; MeasuredDataError names the file and what is wrong."""
+    if not getattr(args, "measured", None):
+        return None
+    from fempic.observe.measured import load_measured
+    ob = args.case.observe
+    return load_measured(args.measured, lines_y=ob.lines_y, bin_width=ob.bin_width,
+                         offset=args.piv_offset, scale=args.piv_scale, flip_y=args.piv_flip_y,
+                         frame_dt=args.piv_frame_dt)
+
+
+def _prepare(args):
+    """Everything that reads the user's input, on every rank before anything runs: the case
+    (with --set), the effects, the measured data.  Raises CaseError / MeasuredDataError."""
+    args.case_path = args.case
+    args.case = load_case(args.case_path, args.overrides)
+    if args.command == "synthesize":
+        args.effects = dict(_name_value(t, "--effect") for t in args.effect)
+        from fempic.study.effects import split_effects
+        split_effects(args.effects)
+    args.measured_data = _measured_data(args)
+    if hasattr(args, "out") and args.command != "mesh":
+        args.out_given = args.out
+        args.out = args.out if args.out is not None else _default_out(args)
+
+
+def _execute(args) -> int:
+    if args.command == "mesh":
+        return _cmd_mesh(args)
+    if args.command == "run":
+        return _cmd_run(args)
+    module, name = _DISPATCH[args.command]
+    return int(getattr(importlib.import_module(module), name)(args) or 0)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of `fempic`; returns the exit status (2 for a bad case or arguments)."""
+    """Entry point of `fempic`; returns the exit status: 0, 2 for bad input (a message naming
+    the file, key or column, the value and what is allowed; no traceback), 130 interrupted.
+
+    Under mpirun every rank reads the input and fails alike, and rank 0 alone prints the
+    message; an error that stops one rank once the ranks work together aborts them all
+    (MPI_Abort with the same status), so none is left waiting."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse: --help (0) or a usage error (2)
         return int(e.code or 0)
+    from mpi4py import MPI
+    comm = MPI.COMM_WORLD
+    if getattr(args, "verbose", False):
+        os.environ["FEMPIC_VERBOSE"] = "1"
+        import logging
+        for f in list(logging.getLogger().filters):
+            logging.getLogger().removeFilter(f)
     try:
-        args.case_path = args.case
-        args.case = load_case(args.case_path, args.overrides)
-        if args.command == "synthesize":
-            args.effects = dict(_name_value(t, "--effect") for t in args.effect)
-        if hasattr(args, "out") and args.command != "mesh":
-            args.out = args.out if args.out is not None else _default_out(args)
-        if args.command == "mesh":
-            return _cmd_mesh(args)
-        if args.command == "run":
-            return _cmd_run(args)
-        module, name = _DISPATCH[args.command]
-        return int(getattr(importlib.import_module(module), name)(args) or 0)
-    except CaseError as e:
-        print(f"fempic: error: {e}", file=sys.stderr)
+        _prepare(args)
+    except BAD_INPUT as e:
+        if comm.rank == 0:
+            print(f"fempic: error: {e}", file=sys.stderr)
         return 2
+    try:
+        return _execute(args)
+    except BAD_INPUT as e:
+        return _fail(comm, f"fempic: error: {e}", 2)
+    except SolverError as e:             # collective: every rank raises it
+        if comm.rank == 0:
+            print(f"fempic: solver failed: {e}", file=sys.stderr)
+        return 3
+    except RunInterrupted as e:          # collective: the ranks agree on the signal
+        if comm.rank == 0:
+            print(f"fempic: interrupted: {e}", file=sys.stderr)
+        return e.status
     except KeyboardInterrupt:
-        print("fempic: interrupted", file=sys.stderr)
-        return 130
+        return _fail(comm, "fempic: interrupted", 130)
+
+
+def _fail(comm, message, status):
+    """Report an error met while running: the status alone; under mpirun all ranks abort."""
+    print(message if comm.size == 1 else f"{message} (rank {comm.rank})", file=sys.stderr)
+    if comm.size > 1:
+        sys.stderr.flush()
+        comm.Abort(status)
+    return status
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -13,3 +13,17 @@ class CaseError(ValueError):
 
 class MassBalanceError(RuntimeError):
     """injected != inside + exited: a parcel was lost or duplicated."""
+
+
+class SolverError(RuntimeError):
+    """A solve that failed (a diverged gas KSP, or with --strict any solver that did not
+    converge); the message names the step, the solver and its residual.  Exit status 3."""
+
+
+class RunInterrupted(RuntimeError):
+    """SIGTERM or SIGINT during a run: a checkpoint and a partial summary were written.
+    ``status`` is the exit status (143 for SIGTERM, 130 for SIGINT)."""
+
+    def __init__(self, message, status):
+        super().__init__(message)
+        self.status = status

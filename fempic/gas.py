@@ -41,6 +41,7 @@ from dolfinx import fem
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from fempic.errors import SolverError
 from fempic.fem import compat
 
 # Defaults tuned for the dense regime, where mass and drag dominate the momentum matrix
@@ -49,9 +50,9 @@ from fempic.fem import compat
 _DEFAULT_OPTIONS = {
     "momentum": {"ksp_type": "gmres", "pc_type": "sor", "ksp_rtol": 1e-8},
     "pressure": {"ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": 1e-8},
-    # the P2 mass matrix never changes: factorise once (PETSc's own Cholesky in serial, MUMPS
-    # in parallel: compat.direct_solver_package; 3D at scale: cg + bjacobi/icc instead)
-    "correction": {"ksp_type": "preonly", "pc_type": "cholesky"},
+    # the P2 mass matrix never changes: factorise once (compat.direct_solver: PETSc's own
+    # Cholesky in serial, SuperLU_DIST in parallel; 3D at scale: cg + bjacobi/icc instead)
+    "correction": {"ksp_type": "preonly"},
 }
 _instances = itertools.count()
 
@@ -184,6 +185,7 @@ class GasSolver:
         self._ksp = self._make_solvers(petsc_options or {})
         self._forces, self._flux_forms = {}, {}
         self._bflux_current = False
+        self.residuals = {}                # relative residual of each KSP's last solve
 
     # -- set-up helpers ------------------------------------------------------------------------
     def _check_tags(self, noslip, slip, pressure, velocity):
@@ -222,6 +224,22 @@ class GasSolver:
             bcs.append(compat.dirichlet_bc_on_dofs(0.0, dofs, Vi))
         return bcs
 
+    def renew_solvers(self):
+        """A new pressure KSP with the same options.  GAMG keeps internal state from one set-up
+        to the next, so a step's pressure solve depends by round-off on the solves before it;
+        after this call it depends on the state alone.  A run renews it where it writes a
+        checkpoint, so that a run continued from the checkpoint (whose solvers are new) steps
+        exactly as the uninterrupted one (a new GAMG costs ~2.4 its re-set-up, so not every
+        step)."""
+        old = self._ksp["pressure"]
+        ksp = PETSc.KSP().create(self.mesh.comm)
+        ksp.setOptionsPrefix(old.getOptionsPrefix())
+        ksp.setOperators(self._A2)
+        ksp.setFromOptions()
+        ksp.setConvergenceHistory(reset=True)
+        old.destroy()
+        self._ksp["pressure"] = ksp
+
     def _make_solvers(self, petsc_options):
         unknown = set(petsc_options) - set(_DEFAULT_OPTIONS)
         if unknown:
@@ -236,12 +254,12 @@ class GasSolver:
             ksp.setOptionsPrefix(prefix)
             defaults = dict(_DEFAULT_OPTIONS[name])
             if defaults.get("ksp_type") == "preonly":
-                defaults["pc_factor_mat_solver_type"] = compat.direct_solver_package(
-                    self.mesh.comm)
+                defaults.update(compat.direct_solver(self.mesh.comm))
             for key, value in {**defaults, **petsc_options.get(name, {})}.items():
                 opts[prefix + key.lstrip("-")] = (str(value).lower() if isinstance(value, bool)
                                                   else value)
             ksp.setFromOptions()
+            ksp.setConvergenceHistory(reset=True)   # this solve's residual norms, for the report
             ksps[name] = ksp
         for name in ("momentum", "correction"):  # start from the last solution
             ksps[name].setInitialGuessNonzero(ksps[name].getType() != "preonly")
@@ -268,6 +286,19 @@ class GasSolver:
             if a is not None:
                 f.x.array[:] = a
 
+    def state(self) -> dict:
+        """This rank's dof arrays of every field that carries over between steps."""
+        return {f"gas.{n}": f.x.array for n, f in self._state_functions().items()}
+
+    def load_state(self, state) -> None:
+        for n, f in self._state_functions().items():
+            f.x.array[:] = state[f"gas.{n}"]
+
+    def _state_functions(self):
+        return {"u": self.u, "u_n": self.u_n, "u_s": self._u_s, "p": self.p, "dp": self._dp,
+                "eps_g": self.eps_g, "eps_g_n": self.eps_g_n, "beta": self.beta, "f_p": self.f_p,
+                "j_p": self.j_p}
+
     def roll_eps_g(self):
         """eps_g^n <- eps_g: the gas fraction of the step just made becomes the old level."""
         self.eps_g_n.x.array[:] = self.eps_g.x.array
@@ -283,11 +314,20 @@ class GasSolver:
         self._u_bc[tag].interpolate(func)
 
     def _solve(self, name, b, x):
+        """Solve with the KSP `name`; its relative residual (the last residual norm over the
+        first, in the KSP's own norm: the number its rtol is compared with; 0 for a direct
+        solve, which computes none) is kept for the solver report (``self.residuals``); a KSP
+        that diverged is a SolverError naming it."""
         ksp = self._ksp[name]
         ksp.solve(b, compat.petsc_vector(x))
-        if ksp.getConvergedReason() < 0:
-            raise RuntimeError(f"GasSolver: {name} solve diverged (KSP reason "
-                               f"{ksp.getConvergedReason()}, {ksp.getIterationNumber()} its)")
+        reason = ksp.getConvergedReason()
+        hist = ksp.getConvergenceHistory()
+        rel = float(hist[-1] / hist[0]) if len(hist) > 1 and hist[0] > 0 else 0.0
+        self.residuals[name] = rel
+        if reason < 0:
+            raise SolverError(f"gas {name} solve diverged (PETSc KSP reason {reason}, "
+                              f"{ksp.getIterationNumber()} iterations, relative residual "
+                              f"{rel:.3g})")
         x.x.scatter_forward()
 
     def step(self):

@@ -60,6 +60,7 @@ from fempic.fem.geometry import TAGS, create_domain
 from fempic.fem.interpolation import Interpolator
 from fempic.fem.locate import CellGeometry, Locator
 from fempic.gas import GasSolver
+from fempic.health import SolverHealth
 from fempic.particles.feed import SiloFeed
 from fempic.particles.migration import migrate, migration_flags
 from fempic.particles.outlet import Discharge
@@ -184,6 +185,7 @@ class Simulation:
         self.filtered = self.proj.length > 0
         self.stats = {"wall_hits": 0, "reverted": 0, "migrated": 0, "packing_iterations": 0,
                       "frictional_iterations": 0, "feed_replaced": 0}
+        self.health = SolverHealth()
         self._fill()
         self.deposit_eps()
         self.gas.roll_eps_g()
@@ -255,6 +257,45 @@ class Simulation:
         self.parcels.extend(new)
         return n_new
 
+    # -- checkpoints -----------------------------------------------------------------------
+    def state(self) -> dict:
+        """This rank's whole state as named numpy arrays: everything the next step reads
+        (parcels, gas fields, the packing's and the frictional stress's warm starts, eps_p,
+        the random generators, the feed's carry, the ledger, the discharge record, the step
+        count).  With `load_state` on a Simulation of the same case, mesh and rank count, the
+        steps that follow are those of the run it was taken from, bit for bit."""
+        from fempic.particles.feed import _rng_state
+        out = {}
+        for part in (self.parcels, self.gas, self.packing, self.frictional, self.feed,
+                     self.discharge, self.health):
+            out.update(part.state())
+        out.update({
+            "sim.t": np.array(self.t), "sim.nstep": np.array(self.nstep),
+            "sim.fed": np.array(self.fed), "sim.rng": _rng_state(self.rng),
+            "sim.eps_p": self.eps_p.x.array, "sim.phi_set": np.array(self.phi is not None),
+            "sim.ledger": np.array([self.ledger.injected_n, self.ledger.injected_kg,
+                                    self.ledger.exited_n, self.ledger.exited_kg]),
+            "sim.stats": np.array([self.stats[k] for k in sorted(self.stats)], dtype=float),
+        })
+        return out
+
+    def load_state(self, state) -> None:
+        """The state of `state()` (taken on the same rank of a run of the same case)."""
+        from fempic.particles.feed import _set_rng_state
+        for part in (self.parcels, self.gas, self.packing, self.frictional, self.feed,
+                     self.discharge, self.health):
+            part.load_state(state)
+        self.t, self.nstep, self.fed = (float(state["sim.t"]), int(state["sim.nstep"]),
+                                        int(state["sim.fed"]))
+        _set_rng_state(self.rng, state["sim.rng"])
+        self.eps_p.x.array[:] = state["sim.eps_p"]
+        self.phi = self.packing.phi if bool(state["sim.phi_set"]) else None
+        n_in, kg_in, n_out, kg_out = state["sim.ledger"]
+        self.ledger = Ledger(int(n_in), float(kg_in), int(n_out), float(kg_out))
+        for k, v in zip(sorted(self.stats), state["sim.stats"]):
+            self.stats[k] = int(v)
+        self._lam = None
+
     # -- coupling fields -------------------------------------------------------------------
     def deposit_eps(self, raw=None):
         """eps_p of the parcels onto P1 (filtered); the gas gets eps_g = 1 - eps_p.  raw: the
@@ -304,6 +345,7 @@ class Simulation:
         dt, par, gas = self.dt, self.case.particles, self.case.gas
         p = self.parcels
         tic = _time.perf_counter()
+        self.health.start_step()
         if self.nstep % SORT_EVERY == 0:
             p.sort_by_cell()
         lam, vg, gradp, eps_p = self._gas_at_parcels()
@@ -343,7 +385,10 @@ class Simulation:
         else:
             eps_f = eps_star = self.deposit_eps()
         self.phi = self.packing.solve(eps_star, dt, coef=self.packing.coefficient(eps_f, beta, dt))
-        self.stats["packing_iterations"] += getattr(self.packing, "iterations", 0)
+        pk = self.packing
+        self.stats["packing_iterations"] += pk.iterations
+        self.health.record("packing", pk.converged, pk.iterations >= getattr(pk, "max_it", 1)
+                           and not pk.converged, pk.residual)
         lam = self.barycentric()
         eps_here = self.interp.value(eps_star, p.cell, lam)
         grad_phi = self.interp.grad(self.phi, p.cell, lam)
@@ -368,6 +413,8 @@ class Simulation:
         self.timing["coupling"] += _time.perf_counter() - tic
         tic = _time.perf_counter()
         g = self.gas.step()
+        for name, rel in self.gas.residuals.items():
+            self.health.record(f"gas_{name}", True, False, rel)
         self.timing["gas"] += _time.perf_counter() - tic
         self.timing["gas_assemble"] += g.get("assemble", 0.0)
         self.timing["gas_solve"] += g.get("solve", 0.0)
@@ -383,7 +430,10 @@ class Simulation:
         lam = self.barycentric()
         weights = p.mass() * (1.0 + p.extra["D"] * dt)     # the implicit drag's, as in step 3
         v_new = self.frictional.apply(p.v, p, lam, weights, self.phi, dt)
-        self.stats["frictional_iterations"] += self.frictional.iterations
+        fr = self.frictional
+        self.stats["frictional_iterations"] += fr.iterations
+        self.health.record("frictional", fr.converged, not fr.converged and
+                           fr.iterations >= getattr(fr, "max_it", 1), fr.residual)
         dv = v_new - p.v
         p.v = v_new
         self.timing["coupling"] += _time.perf_counter() - tic

@@ -68,8 +68,9 @@ def fake_module(monkeypatch):
     def install(name, **funcs):
         mod = types.ModuleType(name)
         for fname, ret in funcs.items():
-            def f(*a, _fname=fname, _ret=ret):
+            def f(*a, _fname=fname, _ret=ret, **kw):
                 calls[_fname] = a
+                calls[_fname + "_kw"] = kw
                 return _ret
             setattr(mod, fname, f)
         monkeypatch.setitem(sys.modules, name, mod)
@@ -78,7 +79,7 @@ def fake_module(monkeypatch):
 
 
 def test_run_dispatches_with_the_overridden_case(fake_module, tmp_path):
-    calls = fake_module("fempic.run", run_case={"steps": 1})
+    calls = fake_module("fempic.run", run_case={"steps": 1}, format_summary="")
     assert main(["run", str(SMALL), "--set", "stress.p_s=8", "--out", str(tmp_path)]) == 0
     case, out_dir = calls["run_case"]
     assert case == load_case(SMALL, ["stress.p_s=8"]) and out_dir == tmp_path
@@ -94,8 +95,10 @@ def test_other_commands_dispatch_with_parsed_arguments(fake_module, tmp_path):
     assert args.effects == {"eps_cp": 0.62, "side_wall_friction": 0.3}
     assert (args.noise, args.seed, args.output) == (0.02, 5, data)
     assert args.case == load_case(SMALL) and args.case_path == str(SMALL)
+    data.write_text("# mass_flux = 300\ny,x,vy\n0.05,0.001,-0.2\n")  # read before dispatch
     assert main(["compare", str(SMALL), "--measured", str(data), "--out", str(tmp_path)]) == 0
     assert calls["compare_cmd"][0].measured == [data]
+    assert calls["compare_cmd"][0].measured_data.mass_flux == 300.0
     assert main(["diagnose", str(SMALL), "--measured", str(data), "--set",
                  "walls.r_n=0.5"]) == 3                     # the function's status is returned
     args = calls["diagnose_cmd"][0]

@@ -150,5 +150,42 @@ def test_measured_csv_reading_and_errors(tmp_path):
         read_pivlab([q])
     q.write_text("PIVlab by W.Th. & E.J.S., ASCII chart output - x\nFRAME: 1\nx [px],y [px],"
                  "u [px/frame],v [px/frame]\n0,0,1,1\n")
-    with pytest.raises(MeasuredDataError, match=r"bad\.txt:2: .*no 'xy' conversion factor"):
+    with pytest.raises(MeasuredDataError, match=r"bad\.txt:2: \[px\] data from an uncalibrated "
+                                                r"export .*--piv-scale"):
         read_pivlab([q])
+    for missing in (tmp_path / "none.csv", tmp_path):
+        with pytest.raises(MeasuredDataError, match="no such file|is a directory"):
+            load_measured([missing])
+    binary = tmp_path / "b.csv"
+    binary.write_bytes(b"\xff\xfe\x00\x81")
+    with pytest.raises(MeasuredDataError, match="not a text file"):
+        read_measured(binary)
+
+
+def test_uncalibrated_pivlab_needs_scale_and_frame_interval(tmp_path):
+    """A [px] / [px/frame] export whose FRAME line says 1 (PIVlab's uncalibrated default) is
+    refused unless the scale and the frame interval are given; then it is read in SI: a
+    velocity of 10 px/frame at 1e-4 m/px and 1e-3 s between frames is 1 m/s."""
+    q = tmp_path / "px.txt"
+    q.write_text("PIVlab by W.Th. & E.J.S., ASCII chart output - x\nFRAME: 1, filenames: A: a & "
+                 "B: b, conversion factor xy (px -> m): 1, conversion factor uv (px/frame -> "
+                 "m/s): 1\nx [px],y [px],u [px/frame],v [px/frame]\n0,0,10,-10\n100,0,10,-10\n")
+    with pytest.raises(MeasuredDataError, match="uncalibrated export .*xy = 1.0"):
+        read_pivlab([q])
+    with pytest.raises(MeasuredDataError, match="uncalibrated export .*uv = 1.0.*--piv-frame-dt"):
+        read_pivlab([q], scale=1e-4)
+    f = read_pivlab([q], scale=1e-4, frame_dt=1e-3)
+    np.testing.assert_allclose(f["vx"], 1.0, rtol=1e-12)
+    np.testing.assert_allclose(f["vy"], 1.0, rtol=1e-12)      # image v down, flip_y: rig up
+    np.testing.assert_allclose(f["x"], [0.0, 0.01], atol=1e-15)
+
+
+def test_pivlab_in_mm_is_read_in_si(tmp_path):
+    """[mm] positions and [mm/s] velocities: 1e-3 of the number in m and m/s."""
+    q = tmp_path / "mm.txt"
+    q.write_text("PIVlab by W.Th. & E.J.S., ASCII chart output - x\nFRAME: 1\nx [mm],y [mm],"
+                 "u [mm/s],v [mm/s]\n0,0,20,30\n5,0,20,30\n")
+    f = read_pivlab([q], flip_y=False)
+    np.testing.assert_allclose(f["x"], [0.0, 0.005], atol=1e-15)
+    np.testing.assert_allclose(f["vx"], 0.02, rtol=1e-12)
+    np.testing.assert_allclose(f["vy"], 0.03, rtol=1e-12)

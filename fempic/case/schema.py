@@ -112,6 +112,9 @@ class Observe:
 @dataclass(frozen=True)
 class Output:
     every: float = _positive(0.1, "s", "time between field snapshots")
+    checkpoint_every: float = _spec(0.0, "s", "simulated time between checkpoints (the whole "
+                                              "state, to continue with --restart; also at the "
+                                              "end and on SIGTERM/SIGINT); 0: none", lo=0)
 
 
 SOLVER_BLOCKS = ("momentum", "pressure", "correction", "packing", "filter", "frictional")

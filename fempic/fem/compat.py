@@ -207,11 +207,16 @@ def dirichlet_bc_on_dofs(value, dofs, V):
     return dolfinx.fem.dirichletbc(ScalarType(value), dofs, V)
 
 
-def direct_solver_package(comm):
-    """The sparse direct solver for a factorisation kept for many solves: PETSc's own
-    (sequential, the fastest back-substitution at these sizes) on one process, MUMPS on
-    several."""
-    return "petsc" if comm.size == 1 else "mumps"
+def direct_solver(comm, symmetric=True):
+    """PETSc options of a sparse direct solve whose factorisation is kept for many solves:
+    PETSc's own (sequential; Cholesky for a symmetric matrix; the fastest back-substitution at
+    these sizes) on one process, SuperLU_DIST's LU on several.  Both give the same bits
+    whenever they are given the same matrix (MUMPS in parallel does not, run to run, which
+    would let a run continued from a checkpoint part from the uninterrupted one)."""
+    if comm.size == 1:
+        return {"ksp_type": "preonly", "pc_type": "cholesky" if symmetric else "lu",
+                "pc_factor_mat_solver_type": "petsc"}
+    return {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "superlu_dist"}
 
 
 def ksp(comm, prefix, options):

@@ -175,9 +175,7 @@ class Projector(Model):
             diag.array[:] = self.m[:self.n_owned]
             A.setDiagonal(diag, addv=PETSc.InsertMode.ADD_VALUES)
             A.assemble()
-            opts = {"ksp_type": "preonly", "pc_type": "cholesky",
-                    "pc_factor_mat_solver_type": compat.direct_solver_package(self.comm),
-                    "ksp_rtol": self.rtol,
+            opts = {**compat.direct_solver(self.comm), "ksp_rtol": self.rtol,
                     "ksp_atol": 1e-300, **self.petsc_options}
             ksp = compat.ksp(self.comm, f"fempic_filter_{id(self)}_", opts)
             ksp.setOperators(A)

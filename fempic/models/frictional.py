@@ -99,6 +99,12 @@ class NoFrictionalStress(Model):
     def reset(self):
         pass
 
+    def state(self) -> dict:
+        return {}
+
+    def load_state(self, state) -> None:
+        pass
+
 
 class _FrictionBase(Model):
     """What both frictional models share: coefficients, spaces, rough boundaries, the lumped
@@ -106,6 +112,8 @@ class _FrictionBase(Model):
 
     active = True
     iterations = 1            # linear solves in the last step
+    converged = True          # the last step's iterations met their tolerance
+    residual = 0.0            # and their relative residual
     coefficients = (
         Coefficient("angle_deg", 25.0, "degree", "angle of internal friction phi_f of the "
                     "beads (Coulomb yield sin(phi_f) tau_p)", lo=0.0, hi=90.0, lo_open=True,
@@ -152,8 +160,7 @@ class _FrictionBase(Model):
         self._facet_tags = facet_tags
         self.bcs = [compat.dirichlet_bc(np.zeros(self.gdim), V, fdim, facets)]
         self._A = None
-        opts = {"ksp_type": "preonly", "pc_type": "lu",
-                "pc_factor_mat_solver_type": compat.direct_solver_package(mesh.comm)}
+        opts = compat.direct_solver(mesh.comm, symmetric=False)
         opts.update(petsc_options or {})
         self._ksp = compat.ksp(mesh.comm, f"fempic_frictional_{id(self)}_", opts)
         # lumped masses m_i per vector block, in V's ordering
@@ -163,6 +170,17 @@ class _FrictionBase(Model):
     def reset(self):
         """Forget the state carried between steps (a new set of parcels)."""
         self.u.x.array[:] = 0.0
+
+    def _carried(self) -> dict:
+        """The arrays carried between steps (a warm start), by name."""
+        return {"u": self.u.x.array}
+
+    def state(self) -> dict:
+        return {f"frictional.{k}": a for k, a in self._carried().items()}
+
+    def load_state(self, state) -> None:
+        for k, a in self._carried().items():
+            a[...] = state[f"frictional.{k}"]
 
     @property
     def p_min(self):
@@ -250,6 +268,9 @@ class SchaefferFriction(_FrictionBase):
         """Forget the lagged velocity (mu_f of the next step from a resting bed)."""
         super().reset()
         self.u_prev.x.array[:] = 0.0
+
+    def _carried(self):
+        return {**super()._carried(), "u_prev": self.u_prev.x.array}
 
     def _viscosity(self, u):
         """mu_f of (S1) as a UFL expression of the velocity u and the pressure self.p."""
@@ -405,6 +426,12 @@ class CoulombPlastic(_FrictionBase):
         return _wall_nodes_step(self.u.x.array.reshape(-1, self.gdim), self._wb, self._nb,
                                 self._Mb, tau_w, rb, self._sb, self._mub)
 
+    def _carried(self):
+        out = {**super()._carried(), "gamma": self.gamma.x.array, "lam": self.lam.x.array}
+        if self.mu_wall is not None:
+            out.update(sb=self._sb, mub=self._mub)
+        return out
+
     def reset(self):
         """Forget the warm start (gamma = lambda = 0, and the wall slip and its multiplier):
         the next step starts stress-free."""
@@ -464,6 +491,8 @@ class CoulombPlastic(_FrictionBase):
             if done:
                 break
         self.iterations = it
+        self.converged = bool(done)
+        self.residual = math.sqrt(max(res2, change2) / max(D2, 1e-300))
         return self.u, jw / rho_f[:, None]
 
 

@@ -105,6 +105,16 @@ class Packing(Model):
         self.residual = 0.0
         self.converged = True
 
+    def state(self) -> dict:
+        """What carries over between steps: phi (the next Newton's start)."""
+        return {"packing.phi": self.phi.x.array,
+                "packing.have_previous": np.array(getattr(self, "_have_previous", False))}
+
+    def load_state(self, state) -> None:
+        self.phi.x.array[:] = state["packing.phi"]
+        if hasattr(self, "_have_previous"):
+            self._have_previous = bool(state["packing.have_previous"])
+
     def coefficient(self, eps_p, beta, dt):
         """c = dt^2 / (rho_p (1 + D dt)) at the nodes (a P1 Function on eps_p's space), with
         D = beta / (rho_p eps_p) the local volume-averaged drag coefficient; eps_p and beta

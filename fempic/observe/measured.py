@@ -70,35 +70,57 @@ class MeasuredData:
         write_measured(path, self.columns, self.meta)
 
 
+def _open(path):
+    """A text file for reading, or MeasuredDataError naming it (missing, a directory, not
+    text)."""
+    try:
+        fh = open(path, encoding="utf-8")
+        fh.read(1 << 16)
+        fh.seek(0)
+        return fh
+    except FileNotFoundError:
+        raise MeasuredDataError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise MeasuredDataError(f"{path}: is a directory, not a measured-data file") from None
+    except UnicodeDecodeError:
+        raise MeasuredDataError(f"{path}: not a text file (UTF-8 expected)") from None
+    except OSError as e:
+        raise MeasuredDataError(f"{path}: cannot be read ({e.strerror})") from None
+
+
 def read_measured(path):
     """Read a measured-data CSV -> MeasuredData; MeasuredDataError names file, line and column."""
     path = str(path)
     meta, header, rows = {}, None, []
-    with open(path, encoding="utf-8") as fh:
-        for lineno, raw in enumerate(fh, 1):
-            line = raw.strip()
-            if not line:
-                continue
-            if line.startswith("#"):
-                if "=" in line:
-                    key, value = line[1:].split("=", 1)
-                    meta[key.strip()] = _meta_value(value)
-                continue
-            cells = [c.strip() for c in line.split(",")]
-            if header is None:
-                header, header_line = cells, lineno
-                missing = [c for c in REQUIRED if c not in header]
-                dup = sorted({c for c in header if header.count(c) > 1})
-                if missing or dup:
-                    raise MeasuredDataError(
-                        f"{path}:{lineno}: header {header}: " + (f"missing required column(s) "
-                        f"{missing} (required: {', '.join(REQUIRED)})" if missing else
-                        f"duplicate column(s) {dup}"))
-            elif len(cells) != len(header):
-                raise MeasuredDataError(f"{path}:{lineno}: {len(cells)} values, but the header "
-                                        f"(line {header_line}) has {len(header)} columns")
-            else:
-                rows.append((lineno, cells))
+    with _open(path) as fh:
+        try:
+            lines = fh.read().splitlines()
+        except UnicodeDecodeError:
+            raise MeasuredDataError(f"{path}: not a text file (UTF-8 expected)") from None
+    for lineno, raw in enumerate(lines, 1):
+        line = raw.strip()
+        if not line:
+            continue
+        if line.startswith("#"):
+            if "=" in line:
+                key, value = line[1:].split("=", 1)
+                meta[key.strip()] = _meta_value(value)
+            continue
+        cells = [c.strip() for c in line.split(",")]
+        if header is None:
+            header, header_line = cells, lineno
+            missing = [c for c in REQUIRED if c not in header]
+            dup = sorted({c for c in header if header.count(c) > 1})
+            if missing or dup:
+                raise MeasuredDataError(
+                    f"{path}:{lineno}: header {header}: " + (f"missing required column(s) "
+                    f"{missing} (required: {', '.join(REQUIRED)})" if missing else
+                    f"duplicate column(s) {dup}"))
+        elif len(cells) != len(header):
+            raise MeasuredDataError(f"{path}:{lineno}: {len(cells)} values, but the header "
+                                    f"(line {header_line}) has {len(header)} columns")
+        else:
+            rows.append((lineno, cells))
     if header is None or not rows:
         raise MeasuredDataError(f"{path}: no {'header' if header is None else 'data'} rows")
     columns = {}
@@ -163,14 +185,14 @@ def write_profiles_csv(path, rows, meta):
 # ---------------------------------------------------------------- PIVlab ASCII chart export
 _FACTOR = {"xy": r"conversion factor xy \(px\s*->\s*m\):\s*([-+0-9.eE]+)",
            "uv": r"conversion factor uv \(px/frame\s*->\s*m/s\):\s*([-+0-9.eE]+)"}
-_SCALES = {"m": 1.0, "px": None}                # position units; None: the FRAME line's factor
-_VSCALES = {"m/s": 1.0, "px/frame": None}
+_SCALES = {"m": 1.0, "mm": 1e-3, "px": None}    # position units; None: uncalibrated
+_VSCALES = {"m/s": 1.0, "mm/s": 1e-3, "px/frame": None}
 
 
 def read_pivlab_file(path):
     """One PIVlab export -> {names, units, data (n, ncol), xy_factor, uv_factor, delimiter}."""
     path = str(path)
-    with open(path, encoding="utf-8", errors="replace") as fh:
+    with _open(path) as fh:
         head = [fh.readline().rstrip("\r\n") for _ in range(3)]
     if not head[0].startswith("PIVlab"):
         raise MeasuredDataError(f"{path}:1: not a PIVlab ASCII chart export (title "
@@ -194,6 +216,8 @@ def read_pivlab_file(path):
         data = np.loadtxt(path, delimiter=delim, skiprows=3, ndmin=2)
     except ValueError:
         _raise_bad_row(path, delim, names)
+    if data.size == 0:
+        raise MeasuredDataError(f"{path}: no data rows after the 3 header lines")
     if data.shape[1] != len(names):
         raise MeasuredDataError(f"{path}:4: {data.shape[1]} values per row, {len(names)} columns "
                                 "in the header")
@@ -216,16 +240,23 @@ def _raise_bad_row(path, delim, names):
     raise MeasuredDataError(f"{path}: unreadable data rows") from None
 
 
-def _unit_scale(path, unit, table, given, from_frame, what):
+def _unit_scale(path, unit, table, given, from_frame, what, flag):
+    """The factor to SI of one PIVlab column unit: the unit's own ([m], [mm], [m/s], [mm/s]),
+    a factor given explicitly, or, for uncalibrated [px] / [px/frame] data, the FRAME line's
+    conversion factor when the export was calibrated (a factor of 1 or none means it was not:
+    the data are refused unless the factor is given)."""
     if unit not in table:
-        raise MeasuredDataError(f"{path}:3: {what} unit [{unit}]; allowed: {list(table)}")
+        raise MeasuredDataError(f"{path}:3: {what} unit [{unit}]; allowed: "
+                                f"{', '.join(table)}")
     if given is not None:
         return float(given)
-    scale = table[unit] if table[unit] is not None else from_frame
-    if scale is None:
-        raise MeasuredDataError(f"{path}:2: [{unit}] data but no '{what}' conversion factor in "
-                                "the FRAME line; pass it explicitly")
-    return scale
+    if table[unit] is not None:
+        return table[unit]
+    if from_frame is None or from_frame == 1.0:
+        raise MeasuredDataError(
+            f"{path}:2: [{unit}] data from an uncalibrated export (conversion factor {what} = "
+            f"{from_frame}); give {flag}")
+    return from_frame
 
 
 def read_pivlab(paths, offset=(0.0, 0.0), scale=None, flip_y=True, px_per_frame_to_m_s=None,
@@ -247,10 +278,12 @@ def read_pivlab(paths, offset=(0.0, 0.0), scale=None, flip_y=True, px_per_frame_
     for p in paths:
         f = read_pivlab_file(p)
         col = {n: f["data"][:, i] for i, n in enumerate(f["names"])}
-        s = _unit_scale(p, f["units"][f["names"].index("x")], _SCALES, scale, f["xy"], "xy")
+        s = _unit_scale(p, f["units"][f["names"].index("x")], _SCALES, scale, f["xy"], "xy",
+                        "the image scale (--piv-scale, metres per pixel)")
         c = _unit_scale(p, f["units"][f["names"].index("u")], _VSCALES,
                         px_per_frame_to_m_s if px_per_frame_to_m_s is not None else
-                        (s / frame_dt if frame_dt else None), f["uv"], "uv")
+                        (s / frame_dt if frame_dt else None), f["uv"], "uv",
+                        "the image scale and the frame interval (--piv-scale, --piv-frame-dt)")
         sy = -1.0 if flip_y else 1.0
         X, Y = offset[0] + s * col["x"], offset[1] + sy * s * col["y"]
         if grid is None:
@@ -333,14 +366,16 @@ def load_measured(paths, lines_y=None, bin_width=None, offset=None, scale=None, 
     The kind is told by the first file's first line ('PIVlab ...' or not); one CSV at a time.
     """
     paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
-    with open(paths[0], encoding="utf-8", errors="replace") as fh:
+    with _open(paths[0]) as fh:
         is_piv = fh.readline().startswith("PIVlab")
     if not is_piv:
         if len(paths) != 1:
-            raise ValueError(f"measured = {[str(p) for p in paths]}: give one CSV (or PIVlab files)")
+            raise MeasuredDataError(f"--measured {' '.join(map(str, paths))}: give one CSV (or "
+                                    "PIVlab files)")
         return read_measured(paths[0])
     if lines_y is None or bin_width is None:
-        raise ValueError("PIVlab data need lines_y and bin_width (observe.lines_y, .bin_width)")
+        raise MeasuredDataError("PIVlab data need lines_y and bin_width (observe.lines_y, "
+                                ".bin_width)")
     field = read_pivlab(paths, offset=offset or (0.0, 0.0), scale=scale, flip_y=flip_y,
                         frame_dt=frame_dt)
     return pivlab_to_measured(field, lines_y, bin_width)

@@ -2,8 +2,9 @@
 
 - `fields.xdmf`: gas velocity (interpolated to P1, since XDMF writes vertex values only),
   gas pressure, eps_p and the packing stress, one snapshot every `output.every` seconds.
-- `parcels.xdmf` (+ .h5): the parcels as a point cloud with velocity, diameter and id, written
-  through meshio's XDMF time-series writer on rank 0 (parcels gathered from all ranks).
+- `parcels.xdmf` (+ .h5): the parcels as point clouds with velocity, diameter and id, one time
+  series (a temporal collection; each snapshot has its own number of points), written on rank
+  0 with the parcels gathered from all ranks.
 - `summary.json`: the run's figures (see docs/outputs.md).
 """
 from __future__ import annotations
@@ -19,10 +20,12 @@ from fempic.fem import compat
 class FieldWriter:
     """Gas and particle fields on the mesh, XDMF time series for ParaView."""
 
-    def __init__(self, path, mesh, functions):
+    def __init__(self, path, mesh, functions, mode="w"):
+        """mode "w": a new file with the mesh; "a": append snapshots to an existing one."""
         self.mesh = mesh
-        self.file = compat.xdmf_file(mesh.comm, path, "w")
-        self.file.write_mesh(mesh)
+        self.file = compat.xdmf_file(mesh.comm, path, mode)
+        if mode == "w":
+            self.file.write_mesh(mesh)
         self.functions = {}
         for name, f in functions.items():
             if compat.element_info(f.function_space)[1] != 1:
@@ -46,38 +49,85 @@ class FieldWriter:
         self.file.close()
 
 
-class ParcelWriter:
-    """Parcels as point clouds, one XDMF file per snapshot (ParaView opens the numbered series).
+class ParcelSeriesWriter:
+    """The parcels as one XDMF time series of point clouds: parcels.xdmf (XML, a temporal
+    collection with one grid per snapshot, each with its own number of points) and parcels.h5
+    (the snapshots' positions, velocities, diameters and ids under /t<k>/).  ParaView opens
+    parcels.xdmf and steps through the times.  Written by rank 0 with the parcels gathered
+    from all ranks; `resume` appends to the files of a run continued from a checkpoint."""
 
-    meshio's time-series writer assumes one fixed mesh; parcels come and go, so every snapshot
-    is its own small XDMF/HDF5 pair, written by rank 0 with the parcels gathered from all ranks.
-    """
-
-    def __init__(self, directory, comm):
+    def __init__(self, path, comm, resume=False, t_resume=None):
         self.comm = comm
-        self.dir = Path(directory)
-        self.count = 0
+        self.xdmf = Path(path)
+        self.h5 = self.xdmf.with_suffix(".h5")
+        self.snapshots = []                       # (t, number of points)
         if comm.rank == 0:
-            self.dir.mkdir(parents=True, exist_ok=True)
+            import h5py
+            if resume and self.h5.exists():
+                with h5py.File(self.h5, "a") as f:
+                    for key in [k for k, g in f.items() if t_resume is not None
+                                and g.attrs["t"] > t_resume + 1e-12]:
+                        del f[key]                # written after the checkpoint: redone
+                    self.snapshots = sorted(((float(g.attrs["t"]), int(g["x"].shape[0]))
+                                             for g in f.values()), key=lambda s: s[0])
+                self._renumber()
+            else:
+                h5py.File(self.h5, "w").close()
+
+    def _renumber(self):
+        """Snapshot groups named t0, t1, ... in time order (after pruning on resume)."""
+        import h5py
+        with h5py.File(self.h5, "a") as f:
+            order = sorted(f.keys(), key=lambda k: f[k].attrs["t"])
+            for i, k in enumerate(order):
+                f.move(k, f"tmp{i}")
+            for i in range(len(order)):
+                f.move(f"tmp{i}", f"t{i}")
 
     def write(self, t, x, v, d, ids):
         parts = self.comm.gather((x, v, d, ids), root=0)
-        if self.comm.rank == 0:
-            import meshio
-            x, v, d, ids = (np.concatenate([p[k] for p in parts]) for k in range(4))
-            pts = np.zeros((x.shape[0], 3))
-            pts[:, : x.shape[1]] = x
-            vel = np.zeros((x.shape[0], 3))
-            vel[:, : v.shape[1]] = v
-            mesh = meshio.Mesh(pts, [("vertex", np.arange(x.shape[0]).reshape(-1, 1))],
-                               point_data={"velocity": vel, "diameter": d,
-                                           "id": ids.astype(np.float64)})
-            path = self.dir / f"parcels_{self.count:05d}.xdmf"
-            meshio.write(path, mesh)
-        self.count += 1
+        if self.comm.rank != 0:
+            return
+        import h5py
+        x, v, d, ids = (np.concatenate([p[k] for p in parts]) for k in range(4))
+        pts = np.zeros((x.shape[0], 3))
+        pts[:, :x.shape[1]] = x
+        vel = np.zeros((x.shape[0], 3))
+        vel[:, :v.shape[1]] = v
+        k = len(self.snapshots)
+        with h5py.File(self.h5, "a") as f:
+            g = f.create_group(f"t{k}")
+            g.attrs["t"] = float(t)
+            g["x"], g["v"], g["d"], g["id"] = pts, vel, d, ids.astype(np.int64)
+        self.snapshots.append((float(t), x.shape[0]))
+        self._write_xdmf()
 
-    def close(self):
-        pass
+    def _write_xdmf(self):
+        name = self.h5.name
+        grids = []
+        for k, (t, n) in enumerate(self.snapshots):
+            grids.append(
+                f'      <Grid Name="parcels" GridType="Uniform"><Time Value="{t!r}"/>\n'
+                f'        <Topology TopologyType="Polyvertex" NumberOfElements="{n}"/>\n'
+                f'        <Geometry GeometryType="XYZ"><DataItem Dimensions="{n} 3" '
+                f'Format="HDF" NumberType="Float" Precision="8">{name}:/t{k}/x</DataItem>'
+                f'</Geometry>\n'
+                f'        <Attribute Name="velocity" AttributeType="Vector" Center="Node">'
+                f'<DataItem Dimensions="{n} 3" Format="HDF" NumberType="Float" Precision="8">'
+                f'{name}:/t{k}/v</DataItem></Attribute>\n'
+                f'        <Attribute Name="diameter" AttributeType="Scalar" Center="Node">'
+                f'<DataItem Dimensions="{n}" Format="HDF" NumberType="Float" Precision="8">'
+                f'{name}:/t{k}/d</DataItem></Attribute>\n'
+                f'        <Attribute Name="id" AttributeType="Scalar" Center="Node">'
+                f'<DataItem Dimensions="{n}" Format="HDF" NumberType="Int" Precision="8">'
+                f'{name}:/t{k}/id</DataItem></Attribute>\n'
+                f'      </Grid>')
+        text = ('<?xml version="1.0" ?>\n<Xdmf Version="3.0">\n  <Domain>\n'
+                '    <Grid Name="parcels" GridType="Collection" CollectionType="Temporal">\n'
+                + "\n".join(grids) + '\n    </Grid>\n  </Domain>\n</Xdmf>\n')
+        tmp = self.xdmf.with_suffix(".xdmf.tmp")
+        tmp.write_text(text)
+        tmp.replace(self.xdmf)
 
 
 def write_json(path, data):

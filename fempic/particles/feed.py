@@ -16,6 +16,17 @@ from __future__ import annotations
 import numpy as np
 
 
+def _rng_state(rng) -> np.ndarray:
+    """A numpy Generator's state as an array of bytes (JSON of its bit generator's state)."""
+    import json
+    return np.frombuffer(json.dumps(rng.bit_generator.state).encode(), dtype=np.uint8)
+
+
+def _set_rng_state(rng, data) -> None:
+    import json
+    rng.bit_generator.state = json.loads(bytes(np.asarray(data, dtype=np.uint8)).decode())
+
+
 class SiloFeed:
     """Top up the feed band to eps_feed, column by column (vectorised over columns and parcels).
 
@@ -44,6 +55,13 @@ class SiloFeed:
         self.col_volume = self.dx * (self.y1 - self.y0) * self.depth
         # fractional parcels carried between steps so that the feed is exact on average
         self._carry = np.zeros(self.ncol)
+
+    def state(self) -> dict:
+        return {"feed.carry": self._carry, "feed.rng": _rng_state(self.rng)}
+
+    def load_state(self, state) -> None:
+        self._carry = np.array(state["feed.carry"])
+        _set_rng_state(self.rng, state["feed.rng"])
 
     def columns(self, x):
         j = np.floor((x[:, 0] - self.x0) / self.dx).astype(np.int64)

@@ -102,6 +102,17 @@ class Discharge:
         self.mass = {"outlet": 0.0, "inlet": 0.0}
         self.meter = MassFluxMeter(self.area)   # kg through the outlet, time-stamped
 
+    def state(self) -> dict:
+        return {"discharge.count": np.array([self.count["outlet"], self.count["inlet"]]),
+                "discharge.mass": np.array([self.mass["outlet"], self.mass["inlet"]]),
+                "discharge.events": np.array([self.meter._t, self.meter._m]).reshape(2, -1)}
+
+    def load_state(self, state) -> None:
+        (self.count["outlet"], self.count["inlet"]) = (int(v) for v in state["discharge.count"])
+        (self.mass["outlet"], self.mass["inlet"]) = (float(v) for v in state["discharge.mass"])
+        t, m = state["discharge.events"]
+        self.meter._t, self.meter._m = [float(v) for v in t], [float(v) for v in m]
+
     def record(self, t, tags, masses, comm):
         """Book the parcels that left this step (tags: boundary tag of each; global sums)."""
         local = np.array([

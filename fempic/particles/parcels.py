@@ -151,6 +151,22 @@ class Parcels:
         """Mass per parcel, m_p = rho_p V_p [kg]."""
         return self.rho * self.volume()
 
+    # -- checkpoints ---------------------------------------------------------------------------
+    def state(self) -> dict:
+        """Every array of the parcels and the id counter (for a checkpoint)."""
+        out = {f"parcels.{k}": getattr(self, k) for k in _BASE}
+        out.update({f"parcels.extra.{k}": a for k, a in self.extra.items()})
+        out["parcels.next_id"] = np.array(self._ids[0], dtype=np.int64)
+        return out
+
+    def load_state(self, state) -> None:
+        """The parcels of a checkpoint (this rank's), replacing these."""
+        for k in _BASE:
+            setattr(self, k, np.array(state[f"parcels.{k}"]))
+        self.extra = {k[len("parcels.extra."):]: np.array(a) for k, a in state.items()
+                      if k.startswith("parcels.extra.")}
+        self._ids[0] = int(state["parcels.next_id"])
+
     # -- MPI buffers ---------------------------------------------------------------------------
     @property
     def ncols(self):

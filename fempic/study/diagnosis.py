@@ -55,7 +55,7 @@ from fempic.observe import observables as obs
 from fempic.case import CaseError, apply_overrides
 from fempic.study.effects import (EFFECTS, apply_effects, camera_sample, camera_view, case_value,
                                   split_effects)
-from fempic.observe.measured import load_measured, write_measured
+from fempic.observe.measured import write_measured
 
 __all__ = ["apply_effects", "camera_sample", "compare", "diagnose", "profile_rows", "report_md",
            "synthesize_cmd", "compare_cmd", "diagnose_cmd"]
@@ -94,7 +94,7 @@ def _nearest_line(ys, y):
 
 def _run(case, out=None):
     from fempic.run import run_case
-    return run_case(case, out, comm=MPI.COMM_WORLD)
+    return run_case(case, out, comm=MPI.COMM_WORLD, overwrite=True)
 
 
 def profile_rows(out):
@@ -125,9 +125,7 @@ def compare_cmd(args):
     """`fempic compare`: the case run at the measured lines, then compare.json and a plot."""
     from fempic.observe import plots
     from fempic.observe.output import write_json
-    meas = load_measured(args.measured, lines_y=args.case.observe.lines_y,
-                         bin_width=args.case.observe.bin_width, offset=args.piv_offset,
-                         scale=args.piv_scale, flip_y=args.piv_flip_y)
+    meas = args.measured_data
     ys = sorted({float(y) for y, _ in meas.lines()})
     case = apply_overrides(args.case, {"observe.lines_y": ys})
     summary = _run(case, args.out)
@@ -570,9 +568,7 @@ def diagnose_cmd(args):
     from fempic.observe import plots
     from fempic.study import runner as runs
     from fempic.observe.output import write_json
-    meas = load_measured(args.measured, lines_y=args.case.observe.lines_y,
-                         bin_width=args.case.observe.bin_width, offset=args.piv_offset,
-                         scale=args.piv_scale, flip_y=args.piv_flip_y)
+    meas = args.measured_data
     args.out.mkdir(parents=True, exist_ok=True)
     rep = diagnose(args.case, meas, args.out, run=runs.runner(reuse=True),
                    names=args.candidates, hold_out=args.hold_out, refine=args.refine,

@@ -81,7 +81,8 @@ def run_one(case: Case, run_dir, comm=None, progress=False) -> dict:
     from mpi4py import MPI
     from fempic.run import run_case
     comm = MPI.COMM_WORLD if comm is None else comm
-    summary = run_case(case, run_dir, comm=comm, progress=progress, write_fields=False)
+    summary = run_case(case, run_dir, comm=comm, progress=progress, write_fields=False,
+                       overwrite=True)
     out = None
     if comm.rank == 0:
         out = run_summary(summary, read_profile(run_dir, mid_line(case)), run_dir)

@@ -78,14 +78,10 @@ def sweep(case: Case, param: str, values: Sequence[Any], out, measured_m_dot=Non
 
 
 def measured_m_dot(args):
-    paths = getattr(args, "measured", None)
-    if not paths:
-        return None
-    from fempic.observe.measured import MeasuredDataError, read_measured
-    try:
-        return read_measured(paths[0]).mass_flux      # '# mass_flux = ...' of a measured CSV
-    except MeasuredDataError:                          # e.g. a PIVlab export: no mass flux
-        return None
+    """The mass flux of the command's measured data ('# mass_flux = ...' of a CSV), or None
+    (none given, or a PIVlab export, which has no mass flux)."""
+    data = getattr(args, "measured_data", None)
+    return None if data is None else data.mass_flux
 
 
 def sweep_cmd(args) -> int:

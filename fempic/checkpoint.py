@@ -1,0 +1,92 @@
+"""Checkpoints of a run: the whole state, written atomically, read back on the same ranks.
+
+A checkpoint is a directory ``RUN/checkpoint/`` holding one ``rank<r>.npz`` per rank (that
+rank's arrays: its parcels, its share of the gas fields, the random generators, the ledger,
+...; fempic.simulation.Simulation.state and the run's observers) and ``checkpoint.json`` (the
+step, the time, the rank count, the case as it ran, and per rank a fingerprint of its part of
+the mesh).  It is written into ``checkpoint.tmp/`` (each file flushed to disk with fsync), which
+then replaces the old checkpoint by a rename: a run killed while writing leaves the previous
+checkpoint whole.
+
+Reading checks that the checkpoint fits: the same rank count and, on every rank, the same cells
+(the fingerprint), so that each rank's arrays line up with its dofs.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from fempic.errors import CaseError
+
+__all__ = ["write_checkpoint", "read_checkpoint", "mesh_fingerprint", "CHECKPOINT"]
+
+CHECKPOINT = "checkpoint"
+
+
+def mesh_fingerprint(mesh) -> list[float]:
+    """(owned cells, nodes, sum and sum of squares of the node coordinates) of this rank's part:
+    equal for two runs whose partitions agree."""
+    x = mesh.geometry.x
+    n_cells = mesh.topology.index_map(mesh.topology.dim).size_local
+    return [float(n_cells), float(len(x)), float(x.sum()), float((x * x).sum())]
+
+
+def _fsync_write(path: Path, write) -> None:
+    with open(path, "wb") as fh:
+        write(fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def write_checkpoint(run_dir, state: dict, meta: dict, comm) -> Path:
+    """Write this rank's ``state`` (name -> array) and rank 0's ``meta`` (JSON-able) as the
+    run's checkpoint; collective.  Returns the checkpoint directory."""
+    run_dir = Path(run_dir)
+    final, tmp, old = (run_dir / CHECKPOINT, run_dir / f"{CHECKPOINT}.tmp",
+                       run_dir / f"{CHECKPOINT}.old")
+    if comm.rank == 0:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+    comm.barrier()
+    _fsync_write(tmp / f"rank{comm.rank}.npz", lambda fh: np.savez(fh, **state))
+    prints = comm.gather(meta.get("fingerprint"), root=0)
+    comm.barrier()
+    if comm.rank == 0:
+        info = dict(meta, ranks=comm.size, fingerprints=prints)
+        info.pop("fingerprint", None)
+        _fsync_write(tmp / "checkpoint.json",
+                     lambda fh: fh.write(json.dumps(info, indent=1).encode()))
+        if final.exists():
+            final.rename(old)
+        tmp.rename(final)
+        shutil.rmtree(old, ignore_errors=True)
+    comm.barrier()
+    return final
+
+
+def read_checkpoint(run_dir, comm, fingerprint) -> tuple[dict, dict]:
+    """(this rank's state, the checkpoint's meta) of ``run_dir``'s checkpoint; CaseError when
+    there is none, or when it was written on another number of ranks or another mesh."""
+    path = Path(run_dir) / CHECKPOINT
+    meta_file = path / "checkpoint.json"
+    if not meta_file.is_file():
+        raise CaseError(f"--restart {run_dir}: no checkpoint there ({meta_file} is missing; a "
+                        "run writes one with output.checkpoint_every > 0, at its end and on "
+                        "SIGTERM/SIGINT)")
+    meta = json.loads(meta_file.read_text())
+    if meta["ranks"] != comm.size:
+        raise CaseError(f"--restart {run_dir}: the checkpoint was written on {meta['ranks']} "
+                        f"rank(s); run it on {meta['ranks']} (mpirun -n {meta['ranks']}), not "
+                        f"{comm.size}")
+    mine = meta["fingerprints"][comm.rank]
+    ok = comm.allreduce(int(np.allclose(mine, fingerprint, rtol=1e-12, atol=0.0)))
+    if ok != comm.size:
+        raise CaseError(f"--restart {run_dir}: the mesh differs from the checkpoint's (another "
+                        "geometry, mesh size or partition)")
+    with np.load(path / f"rank{comm.rank}.npz", allow_pickle=False) as data:
+        state = {k: data[k] for k in data.files}
+    return state, meta

@@ -1,0 +1,197 @@
+"""Runs that survive and say what happened: checkpoint and restart, signals, solver health, the
+outputs a user picks up.
+
+Reference for the restart: the uninterrupted run itself.  A run stopped at a checkpoint and
+continued from it makes the same steps with the same numbers (every array of the state is
+written; the solvers that keep history between solves, GAMG's set-up, are renewed where a
+checkpoint is written, in both runs), so its summary.json equals the uninterrupted run's in
+every entry but the wall-clock ones (timing, wall_time_s, provenance), and profiles.csv and
+m_dot.csv are the same bytes.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tomllib
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fempic.case import case_from_dict, load_case
+from fempic.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ROOT / "demos" / "cases" / "cylinder_small.toml"
+# 4 mm cells (1007 triangles, 12.3k parcels); a checkpoint every 0.02 s = 40 steps
+TINY = ["mesh.size=0.004", "time.sample_window=0.03", "output.checkpoint_every=0.02",
+        "output.every=0.02"]
+CLOCK = ("timing", "wall_time_s", "provenance")
+
+
+def _set(*keys):
+    return [a for k in keys for a in ("--set", k)]
+
+
+def _same_results(a: Path, b: Path):
+    sa, sb = (json.loads((d / "summary.json").read_text()) for d in (a, b))
+    for s in (sa, sb):
+        for k in CLOCK:
+            s.pop(k)
+    assert sa == sb
+    for name in ("profiles.csv", "m_dot.csv"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+
+
+def test_restart_continues_exactly_as_the_uninterrupted_run(tmp_path):
+    """0.06 s in one run, against 0.04 s, then --restart with time.end = 0.06."""
+    full, part = tmp_path / "full", tmp_path / "part"
+    assert main(["run", str(SMALL), *_set(*TINY, "time.end=0.06"), "--out", str(full)]) == 0
+    assert main(["run", str(SMALL), *_set(*TINY, "time.end=0.04"), "--out", str(part)]) == 0
+    assert json.loads((part / "checkpoint" / "checkpoint.json").read_text())["step"] == 80
+    assert main(["run", str(SMALL), *_set(*TINY, "time.end=0.06"), "--restart",
+                 str(part)]) == 0
+    _same_results(full, part)
+    s = json.loads((part / "summary.json").read_text())
+    assert s["provenance"]["restarted_from"]["step"] == 80 and s["steps"] == 120
+    # the parcels' XDMF series holds each snapshot once, in time order
+    grids = ET.parse(part / "parcels.xdmf").getroot().findall(".//Grid/Grid")
+    times = [float(g.find("Time").get("Value")) for g in grids]
+    assert len(times) == 4 and times == sorted(times)          # t = dt, 0.02, 0.04, 0.06
+
+
+@pytest.mark.mpi
+def test_restart_on_two_ranks(tmp_path):
+    mpirun = shutil.which("mpirun")
+    if mpirun is None:
+        pytest.skip("mpirun not found")
+
+    def fempic(*args):
+        r = subprocess.run([mpirun, "--allow-run-as-root", "--oversubscribe", "-n", "2",
+                            sys.executable, "-m", "fempic", "run", str(SMALL), *args],
+                           capture_output=True, text=True, timeout=600, env=dict(os.environ))
+        return r.returncode, r.stderr
+    full, part = tmp_path / "full", tmp_path / "part"
+    code, err = fempic(*_set(*TINY, "time.end=0.06"), "--out", str(full))
+    assert code == 0, err[-2000:]
+    assert fempic(*_set(*TINY, "time.end=0.04"), "--out", str(part))[0] == 0
+    assert fempic(*_set(*TINY, "time.end=0.06"), "--restart", str(part))[0] == 0
+    _same_results(full, part)
+    # a 2-rank checkpoint is refused on one rank, naming the rank count
+    code = main(["run", str(SMALL), *_set(*TINY, "time.end=0.08"), "--restart", str(part)])
+    assert code == 2
+
+
+def test_sigterm_writes_a_checkpoint_and_a_partial_summary(tmp_path, monkeypatch, capsys):
+    """SIGTERM (sent by the run's own step 30 here) ends the run after that step with status
+    143, a checkpoint at step 30 and a partial summary saying so; the run continues from it."""
+    from fempic.simulation import Simulation
+    step = Simulation.step
+
+    def stepping(self):
+        step(self)
+        if self.nstep == 30:
+            os.kill(os.getpid(), signal.SIGTERM)
+    monkeypatch.setattr(Simulation, "step", stepping)
+    out = tmp_path / "r"
+    over = _set("mesh.size=0.004", "time.end=0.05", "time.sample_window=0.02")
+    assert main(["run", str(SMALL), *over, "--out", str(out)]) == 143
+    assert "SIGTERM at step 30" in capsys.readouterr().err
+    assert json.loads((out / "summary.json").read_text())["interrupted"]["step"] == 30
+    assert json.loads((out / "checkpoint" / "checkpoint.json").read_text())["step"] == 30
+    monkeypatch.setattr(Simulation, "step", step)
+    assert main(["run", str(SMALL), *over, "--restart", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["steps"] == 100 and "interrupted" not in s and s["mass_balance"]["lost"] == 0
+
+
+def test_stale_out_is_refused_and_a_changed_case_cannot_restart(tmp_path, capsys):
+    out = tmp_path / "r"
+    over = _set("mesh.size=0.004", "time.end=0.01", "time.sample_window=0.005",
+                "output.checkpoint_every=0.005")
+    assert main(["run", str(SMALL), *over, "--out", str(out)]) == 0
+    assert main(["run", str(SMALL), *over, "--out", str(out)]) == 2
+    assert "holds the outputs of an earlier run" in capsys.readouterr().err
+    (out / "mine.txt").write_text("a user's file")
+    assert main(["run", str(SMALL), *over, "--out", str(out), "--overwrite"]) == 0
+    assert (out / "mine.txt").exists()                      # only fempic's outputs replaced
+    assert main(["run", str(SMALL), *over, "--set", "stress.p_s=50", "--restart",
+                 str(out)]) == 2
+    assert "differs from the checkpoint's in stress.p_s" in capsys.readouterr().err
+
+
+def test_outputs_a_user_picks_up(tmp_path):
+    out = tmp_path / "r"
+    assert main(["run", str(SMALL), *_set("mesh.size=0.004", "time.end=0.04",
+                                          "time.sample_window=0.02", "output.every=0.02",
+                                          "stress.p_s=90"), "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    # the case as it ran, every key: loads back to the case given
+    ran = case_from_dict(tomllib.loads((out / "case.toml").read_text()))
+    assert ran == load_case(SMALL, ["mesh.size=0.004", "time.end=0.04",
+                                    "time.sample_window=0.02", "output.every=0.02",
+                                    "stress.p_s=90"])
+    prov = s["provenance"]
+    assert prov["ranks"] == 1 and prov["dolfinx"] and prov["numba"] and prov["start_time"]
+    # solver health: every solve of every step reported
+    for name in ("gas_momentum", "gas_pressure", "gas_correction", "packing"):
+        assert s["solver"][name]["steps"] == s["steps"] == 80
+        assert s["solver"][name]["failed_steps"] == 0
+    # m_dot.csv: the discharge series and the ledger; injected = inside + exited in each row
+    rows = np.genfromtxt(out / "m_dot.csv", delimiter=",", names=True, skip_header=1)
+    assert rows.size >= 4 and np.all(rows["injected"] == rows["parcels_inside"] + rows["exited"])
+    assert rows["parcels_inside"][-1] == s["parcels"]
+    # ParaView files: the gas fields, the time-averaged particle fields, the parcel series
+    import h5py
+    for f in ("fields.xdmf", "particles_mean.xdmf", "parcels.xdmf"):
+        ET.parse(out / f)
+    grids = ET.parse(out / "parcels.xdmf").getroot().findall(".//Grid/Grid")
+    with h5py.File(out / "parcels.h5") as h5:
+        for k, g in enumerate(grids):
+            n = int(g.find("Topology").get("NumberOfElements"))
+            assert h5[f"t{k}/x"].shape == (n, 3) and h5[f"t{k}/id"].shape == (n,)
+
+
+def test_strict_stops_at_a_solve_that_does_not_converge(tmp_path, capsys):
+    """packing.max_it = 1: the packing Newton cannot reach 1e-10 in one iteration in a dense
+    bed; without --strict the run goes on and counts the failed steps, with it the run stops
+    at the first one with status 3, naming the step and the solver."""
+    over = _set("mesh.size=0.004", "time.end=0.01", "time.sample_window=0.005",
+                "packing.max_it=1")
+    assert main(["run", str(SMALL), *over, "--out", str(tmp_path / "a")]) == 0
+    s = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert s["solver"]["packing"]["failed_steps"] > 0
+    assert s["solver"]["packing"]["max_iterations_hit"] == s["solver"]["packing"]["failed_steps"]
+    capsys.readouterr()
+    assert main(["run", str(SMALL), *over, "--out", str(tmp_path / "b"), "--strict"]) == 3
+    err = capsys.readouterr().err
+    assert "step 1 " in err and "packing (residual" in err and "--strict" in err
+
+
+def test_a_diverged_gas_solve_stops_the_run_and_keeps_the_checkpoint_before_it(tmp_path,
+                                                                                capsys):
+    """solver.pressure.ksp_max_it = 1: GAMG-CG cannot reach its rtol in one iteration, PETSc
+    reports KSP_DIVERGED_ITS (-3).  The run stops at that step with status 3, naming the step,
+    the solver and its residual; the checkpoint from before it is kept, and the run continues
+    from it with other solver options."""
+    out = tmp_path / "r"
+    over = _set("mesh.size=0.004", "time.sample_window=0.005", "output.checkpoint_every=0.01")
+    assert main(["run", str(SMALL), *over, "--set", "time.end=0.02", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["run", str(SMALL), *over, "--set", "time.end=0.03", "--set",
+                 "solver.pressure.ksp_max_it=1", "--restart", str(out)]) == 3
+    err = capsys.readouterr().err
+    assert "step 41 " in err and "gas pressure solve diverged" in err and "residual" in err
+    assert str(out / "checkpoint") in err
+    assert json.loads((out / "checkpoint" / "checkpoint.json").read_text())["step"] == 40
+    s = json.loads((out / "summary.json").read_text())
+    assert "gas pressure" in s["interrupted"]["solver_error"]
+    assert main(["run", str(SMALL), *over, "--set", "time.end=0.03", "--restart",
+                 str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["steps"] == 60 and s["solver"]["gas_pressure"]["failed_steps"] == 0
