@@ -1,5 +1,7 @@
 """The `fempic` command line (also `python -m fempic`).
 
+    fempic check CASE.toml [--set K=V ...] [--effect NAME=VALUE ...] [--measured DATA ...]
+                 [--print]
     fempic mesh [CASE.toml] [--set K=V ...] -o FILE.msh
     fempic run CASE.toml [--set K=V ...] [--out DIR]
     fempic synthesize CASE.toml [--effect NAME=VALUE ...] [--set K=V ...] [--noise REL]
@@ -47,7 +49,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from fempic.case import CaseError, load_case
-from fempic.errors import RunInterrupted, SolverError
+from fempic.errors import MassBalanceError, RunFailed, RunInterrupted, SolverError
 from fempic.observe.measured import MeasuredDataError
 
 #: errors of the user's input: exit status 2 with the message, no traceback
@@ -105,7 +107,19 @@ def _floats_pair(text: str) -> tuple[float, float]:
         a, b = (float(p) for p in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r}: expected two numbers X,Y") from None
+    if not (math.isfinite(a) and math.isfinite(b)):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected two finite numbers X,Y")
     return a, b
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number > 0") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number > 0")
+    return v
 
 
 def _add_common(p: argparse.ArgumentParser, case_required: bool = True, out: bool = True):
@@ -130,9 +144,9 @@ def _add_measured(p: argparse.ArgumentParser, required: bool = True):
                         "averaged)")
     p.add_argument("--piv-offset", type=_floats_pair, default=None, metavar="X0,Y0",
                    help="PIVlab only: rig coordinates (m) of the image origin")
-    p.add_argument("--piv-scale", type=float, default=None, metavar="S",
+    p.add_argument("--piv-scale", type=_positive_float, default=None, metavar="S",
                    help="PIVlab only: metres per pixel, for an uncalibrated export in [px]")
-    p.add_argument("--piv-frame-dt", type=float, default=None, metavar="DT",
+    p.add_argument("--piv-frame-dt", type=_positive_float, default=None, metavar="DT",
                    help="PIVlab only: seconds between the two frames of a pair, for an "
                         "uncalibrated export in [px/frame]")
     p.add_argument("--piv-flip-y", action=argparse.BooleanOptionalAction, default=True,
@@ -147,6 +161,15 @@ def build_parser() -> argparse.ArgumentParser:
         description="Finite-element MP-PIC (CPFD) of dense gas-particle flow around an "
                     "obstacle in a quasi-2D channel.")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser("check", help="read and validate a case (with --set), effects and "
+                                     "measured data without running anything: exit 0 or 2")
+    _add_common(p, out=False)
+    p.add_argument("--effect", dest="effect", action="append", default=[],
+                   metavar="NAME=VALUE", help="an effect to check, as for synthesize")
+    _add_measured(p, required=False)
+    p.add_argument("--print", dest="print_case", action="store_true",
+                   help="print the case as it would run, every key (TOML)")
 
     p = sub.add_parser("mesh", help="mesh the case's geometry (meshes/channel.geo via gmsh)")
     _add_common(p, case_required=False, out=False)
@@ -250,6 +273,30 @@ def _cmd_mesh(args) -> int:
     return 0
 
 
+def _cmd_check(args) -> int:
+    """The input has been read and validated by _prepare; say what it is."""
+    from mpi4py import MPI
+    if MPI.COMM_WORLD.rank != 0:
+        return 0
+    c = args.case
+    if args.print_case:
+        from fempic.case import case_to_toml
+        print(case_to_toml(c), end="")
+        return 0
+    print(f"{args.case_path or '(the paper case 1)'}: valid; {c.geometry.dim}-D, "
+          f"{c.obstacle.shape} obstacle, {c.outlet.model} outlet, "
+          f"t = 0 ... {c.time.end:g} s in steps of {c.time.dt:g} s")
+    for name, value in args.effects.items():
+        print(f"  effect {name} = {value}")
+    if args.measured_data is not None:
+        m = args.measured_data
+        ys = [y for y, _ in m.lines()]
+        print(f"  measured: {len(m.y)} samples on {len(ys)} line(s) at y = "
+              f"{', '.join(f'{y:g}' for y in ys)} m"
+              + (f"; mass flux {m.mass_flux:g} kg/(m^2 s)" if m.mass_flux is not None else ""))
+    return 0
+
+
 def _cmd_run(args) -> int:
     from mpi4py import MPI
     from fempic.run import format_summary, run_case
@@ -288,7 +335,7 @@ def _prepare(args):
     (with --set), the effects, the measured data.  Raises CaseError / MeasuredDataError."""
     args.case_path = args.case
     args.case = load_case(args.case_path, args.overrides)
-    if args.command == "synthesize":
+    if args.command in ("synthesize", "check"):
         args.effects = dict(_name_value(t, "--effect") for t in args.effect)
         from fempic.study.effects import split_effects
         split_effects(args.effects)
@@ -299,6 +346,8 @@ def _prepare(args):
 
 
 def _execute(args) -> int:
+    if args.command == "check":
+        return _cmd_check(args)
     if args.command == "mesh":
         return _cmd_mesh(args)
     if args.command == "run":
@@ -309,7 +358,8 @@ def _execute(args) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of `fempic`; returns the exit status: 0, 2 for bad input (a message naming
-    the file, key or column, the value and what is allowed; no traceback), 130 interrupted.
+    the file, key or column, the value and what is allowed; no traceback), 3 a solver or a run
+    that failed, 130 / 143 interrupted (SIGINT / SIGTERM).
 
     Under mpirun every rank reads the input and fails alike, and rank 0 alone prints the
     message; an error that stops one rank once the ranks work together aborts them all
@@ -339,6 +389,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SolverError as e:             # collective: every rank raises it
         if comm.rank == 0:
             print(f"fempic: solver failed: {e}", file=sys.stderr)
+        return 3
+    except (RunFailed, MassBalanceError) as e:     # collective too (the ledger is global)
+        if comm.rank == 0:
+            print(f"fempic: run failed: {e}", file=sys.stderr)
         return 3
     except RunInterrupted as e:          # collective: the ranks agree on the signal
         if comm.rank == 0:

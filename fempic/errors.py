@@ -20,6 +20,16 @@ class SolverError(RuntimeError):
     converge); the message names the step, the solver and its residual.  Exit status 3."""
 
 
+class RunFailed(RuntimeError):
+    """A study's run that failed twice (once more with another seed, fempic.study.runner): the
+    message names the run directory and both failures.  A study reports it and goes on where
+    it can (a sweep's value, a diagnosis' candidate); ``run_dir`` is the directory."""
+
+    def __init__(self, message, run_dir=None):
+        super().__init__(message)
+        self.run_dir = run_dir
+
+
 class RunInterrupted(RuntimeError):
     """SIGTERM or SIGINT during a run: a checkpoint and a partial summary were written.
     ``status`` is the exit status (143 for SIGTERM, 130 for SIGINT)."""

@@ -59,7 +59,7 @@ class Observer:
     ledger at each frame, and the block sums of the mesh fields eps_p and eps_p v_p (for
     particles_mean.xdmf)."""
 
-    def __init__(self, case: Case, comm, sim: Simulation):
+    def __init__(self, case: Case, comm):
         geo, ob = case.geometry, case.observe
         self.comm = comm
         self.case = case
@@ -313,7 +313,7 @@ def run_case(case: Case, out_dir=None, comm=MPI.COMM_WORLD, progress=True, write
     if out is not None:
         _prepare_out(out, comm, overwrite, restart is not None)
     sim = Simulation(case, comm)
-    observer = Observer(case, comm, sim)
+    observer = Observer(case, comm)
     prov = provenance(comm, argv)
     state = None
     if restart is not None:
@@ -420,7 +420,7 @@ def _finish(sim, observer, out, case, prov, t_wall, fields, parcels_out, interru
     wall = _time.perf_counter() - t_wall
     try:
         summary, rows, field = summarise(sim, observer, wall)
-    except (ValueError, IndexError) as e:        # too short a run for the observables
+    except (ValueError, IndexError, ArithmeticError) as e:   # too short for the observables
         summary, rows, field = dict(time=sim.t, steps=sim.nstep, summary_error=str(e),
                                     mass_balance=sim.mass_balance(), stats=dict(sim.stats),
                                     solver=sim.health.summary()), None, None
@@ -462,8 +462,8 @@ def write_m_dot_csv(path, case, sim, observer):
     """m_dot.csv: per window of the m_dot series (flux_window), its end time, m_dot over it,
     and the ledger at the last camera frame in it (parcels inside, injected, exited)."""
     t_end = sim.t
-    win = flux_window(case, t_end)
-    tw, mw = sim.discharge.meter.series(win, 0.0, t_end)
+    win = flux_window(case, t_end) if t_end > 0 else 0.0
+    tw, mw = sim.discharge.meter.series(win, 0.0, t_end) if win > 0 else ([], [])
     frames = np.array(observer.ledger_frames, dtype=float).reshape(-1, 4)
     with open(path, "w") as fh:
         fh.write("# m_dot: kg/(m^2 s) through the orifice over the window ending at t; "

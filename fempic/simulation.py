@@ -447,12 +447,16 @@ class Simulation:
         x_old = p.x.copy()
         p.x = p.x + dx
         res = self.walls.apply(p, x_old, self.locator)
-        self.stats["wall_hits"] += res.info.get("wall_hits", 0)
-        self.stats["reverted"] += res.reverted
         mig = migrate(p, res, self.cg, self.comm, walls=self.walls, locator=self.locator)
-        self.stats["migrated"] += mig.sent
-        if self.comm.allreduce(len(mig.unclaimed)):
-            raise MassBalanceError(f"{len(mig.unclaimed)} parcels could not be located on any rank")
+        # this step's counts over all ranks, in one reduction
+        hits, reverted, sent, unclaimed = (int(c) for c in self.comm.allreduce(np.array(
+            [res.info.get("wall_hits", 0), mig.reverted, mig.sent,
+             len(mig.unclaimed)], dtype=np.int64)))
+        self.stats["wall_hits"] += hits
+        self.stats["reverted"] += reverted
+        self.stats["migrated"] += sent
+        if unclaimed:
+            raise MassBalanceError(f"{unclaimed} parcels could not be located on any rank")
         gone = p.remove(mig.exited)
         tags = mig.exit_tag[mig.exited]
         self.discharge.record(self.t + self.dt, tags, gone.mass(), self.comm)

@@ -202,10 +202,9 @@ def hidden(tmp_path_factory):
 
 
 def _diagnose(hidden, name):
-    from fempic.study import runner
     case, data, out = hidden
-    return diagnosis.diagnose(case, data[name], out / name, run=runner.runner(reuse=True),
-                              refine=2, max_runs=2, runs_dir=out / "runs", log=lambda s: None)
+    return diagnosis.diagnose(case, data[name], out / name, refine=2, max_runs=2,
+                              runs_dir=out / "runs", log=lambda s: None)
 
 
 def test_no_hidden_effect_gives_no_cause(hidden):
@@ -285,6 +284,35 @@ def test_diagnose_command_writes_the_interface_files(hidden, tmp_path):
     # a candidate name that is not an effect is refused with the allowed ones (exit 2)
     assert main(["diagnose", "demos/cases/cylinder_small.toml", *sets, "--measured", str(csv),
                  "--candidates", "p_s,wall_typo", "--out", str(tmp_path / "bad")]) == 2
+
+
+def test_a_candidate_whose_runs_fail_is_dropped_and_reported(hidden, tmp_path):
+    """The p_s probe made to fail (both tries): the diagnosis goes on with the other
+    candidates, names p_s in failed_runs and in diagnosis.md, and ranks no p_s.  The other runs
+    are the ones the tests above made (copied, so theirs stay as they are)."""
+    import shutil
+    from fempic.errors import SolverError
+    from fempic.study import runner
+    case, data, out = hidden
+    runs_dir = tmp_path / "runs"
+    if (out / "runs").is_dir():
+        shutil.copytree(out / "runs", runs_dir)
+    for d in runs_dir.glob("p_s=*"):
+        shutil.rmtree(d)
+    real, tried = runner.runner(reuse=True), []
+
+    def run(c, d):
+        if Path(d).name.startswith("p_s="):
+            tried.append(c.particles.seed)
+            raise SolverError("gas pressure solve diverged (made to fail)")
+        return real(c, d)
+    rep = diagnosis.diagnose(case, data["none"], tmp_path / "o", run=run, refine=0,
+                             max_runs=0, runs_dir=runs_dir, log=lambda s: None)
+    assert tried == [case.particles.seed, case.particles.seed + runner.RETRY_SEED_OFFSET]
+    assert "made to fail" in rep["failed_runs"]["p_s"]
+    names = [c["name"] for c in rep["candidates"]]
+    assert "p_s" not in names and "eps_cp" in names
+    assert "- p_s: " in diagnosis.report_md(rep, "case.toml")
 
 
 def test_candidates_follow_the_case():

@@ -68,7 +68,7 @@ def test_flowing_run_conserves_parcels_and_exits_only_through_the_orifice():
 
 def test_fed_parcels_on_the_walls_and_the_inlet_are_all_placed():
     """The feed's parcels sit within round-off of the side walls and of the inlet (the feed
-    band's edges): 2e5 parcels placed at x = +-W/2 and y = inlet, each displaced by up to
+    band's edges): 1e6 parcels placed at x = +-W/2 and y = inlet, each displaced by up to
     1e-12 m either way (outside the mesh by round-off for half of them).  Every one must end
     in a cell and be booked: injected = inside, exactly, in parcels (a fed parcel that no
     rank's cells claim is moved towards the band's centre by 1e-6 of its distance to it,
@@ -77,7 +77,7 @@ def test_fed_parcels_on_the_walls_and_the_inlet_are_all_placed():
     sim = Simulation(load_case("demos/cases/cylinder_small.toml", OVERRIDES), comm=comm)
     n0 = sim.mass_balance()["parcels"]["inside"]
     rng = np.random.default_rng(3)
-    n = 200_000 if comm.rank == 0 else 0
+    n = 1_000_000 if comm.rank == 0 else 0
     top = H + HF
     side = rng.integers(0, 3, n)                 # left wall, right wall, inlet
     x = np.empty((n, 2))

@@ -103,6 +103,52 @@ def test_sweep_end_to_end(tmp_path):
         assert float(r["lost_kg"]) == 0 and float(r["m_dot"]) >= 0
 
 
+def test_attempt_retries_a_failed_run_once_with_another_seed(tmp_path):
+    """A run that fails is made once more with particles.seed + 1000; a second failure is a
+    RunFailed naming both; a case the validation refuses is not retried."""
+    from fempic.errors import CaseError, RunFailed, SolverError
+    case = load_case(SMALL)
+    seeds = []
+
+    def flaky(c, d):                         # fails with the case's own seed only
+        seeds.append(c.particles.seed)
+        if c.particles.seed == case.particles.seed:
+            raise SolverError("gas pressure solve diverged (made to fail)")
+        return dict(m_dot=1.0, run_dir=str(d))
+    res = runner.attempt(case, tmp_path, flaky, log=lambda s: None)
+    assert seeds == [1, 1001] and res["retried_with_seed"] == 1001
+    seeds.clear()
+
+    def broken(c, d):
+        seeds.append(c.particles.seed)
+        raise SolverError(f"diverged with seed {c.particles.seed}")
+    with pytest.raises(RunFailed, match="failed twice.*diverged with seed 1;.*seed 1001"):
+        runner.attempt(case, tmp_path, broken, log=lambda s: None)
+    assert seeds == [1, 1001]
+    seeds.clear()
+
+    def refused(c, d):
+        seeds.append(c.particles.seed)
+        raise CaseError("stress.p_s = -1.0: must be > 0")
+    with pytest.raises(RunFailed, match="p_s"):
+        runner.attempt(case, tmp_path, refused, log=lambda s: None)
+    assert seeds == [1]
+
+
+def test_a_sweep_reports_a_run_that_fails_twice_and_goes_on(tmp_path):
+    """packing.max_it = 1 with raise_on_failure: the packing Newton cannot converge in one
+    iteration in the dense bed, so that run stops at its first step (SolverError), with either
+    seed; the sweep's other value runs, sweep.csv has the failed row with NaN figures and its
+    reason, and the command ends with status 1."""
+    out = tmp_path / "sw"
+    assert main(["sweep", str(SMALL), "--param", "packing.max_it", "--values", "1,60", *TINY,
+                 "--set", "packing.raise_on_failure=true", "--out", str(out)]) == 1
+    rows = list(csv.DictReader(open(out / "sweep.csv")))
+    assert "failed twice" in rows[0]["failed"] and "packing" in rows[0]["failed"]
+    assert math.isnan(float(rows[0]["m_dot"])) and rows[1]["failed"] == ""
+    assert float(rows[1]["m_dot"]) > 0 and float(rows[1]["lost_kg"]) == 0
+
+
 def test_sensitivity_end_to_end(tmp_path):
     out = tmp_path / "se"
     assert main(["sensitivity", str(SMALL), "--params", "stress.p_s", "--rel", "0.05", *TINY,

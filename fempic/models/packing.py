@@ -31,6 +31,7 @@ import warnings
 
 import numpy as np
 
+from fempic.errors import SolverError
 from fempic.registry import Coefficient, Model, declare
 
 __all__ = ["PACKING", "Packing", "ImplicitPacking", "ExplicitPacking", "correction_velocity",
@@ -259,7 +260,7 @@ class ImplicitPacking(Packing):
         Coefficient("use_previous", True, kind="bool",
                     doc="start Newton from the previous step's phi"),
         Coefficient("raise_on_failure", False, kind="bool",
-                    doc="a Newton that does not converge raises instead of warning"))
+                    doc="a Newton that does not converge stops the run (SolverError, exit 3)"))
 
     def __init__(self, stress, V, rho_p=None, facet_tags=None, open_tags=(),
                  petsc_options=None, eps_min=0.01, eps_sub=0.0, rtol=1e-10, max_it=60,
@@ -276,6 +277,7 @@ class ImplicitPacking(Packing):
         self.max_it = int(max_it)
         self.use_previous = bool(use_previous)
         self.raise_on_failure = bool(raise_on_failure)
+        self._warned = False
         eps_cp = getattr(stress, "eps_cp", 0.6)
         self.eps_switch = 0.5 * eps_cp if eps_switch is None else float(eps_switch)
         self._eps_guess_max = eps_cp * (1.0 - 1e-3)
@@ -478,8 +480,11 @@ class ImplicitPacking(Packing):
             msg = (f"implicit packing: Newton did not converge in {it} iterations "
                    f"(residual {res:.3e} > packing.rtol = {self.rtol:g})")
             if self.raise_on_failure:
-                raise RuntimeError(msg)
-            warnings.warn(msg, RuntimeWarning)
+                raise SolverError(msg)
+            if not self._warned:               # once; the run's solver report counts them all
+                warnings.warn(msg + "; the steps that do not converge are counted in "
+                              "summary.json's solver.packing", RuntimeWarning)
+                self._warned = True
         return self._store(phi)
 
     def eps_new_function(self):

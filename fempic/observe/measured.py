@@ -221,7 +221,25 @@ def read_pivlab_file(path):
     if data.shape[1] != len(names):
         raise MeasuredDataError(f"{path}:4: {data.shape[1]} values per row, {len(names)} columns "
                                 "in the header")
+    for need in ("x", "y"):            # velocities may be NaN (masked vectors), positions not
+        bad = np.flatnonzero(~np.isfinite(data[:, names.index(need)]))
+        if bad.size:
+            raise MeasuredDataError(f"{path}:{_data_line(path, bad[0])}: column '{need}': "
+                                    f"{data[bad[0], names.index(need)]!r} is not a finite "
+                                    "position")
     return dict(names=names, units=units, data=data, delimiter=delim, **factors)
+
+
+def _data_line(path, row):
+    """The line number of data row `row` (0-based; blank lines skipped) of a PIVlab file."""
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        k = -1
+        for lineno, line in enumerate(fh, 1):
+            if lineno > 3 and line.strip():
+                k += 1
+                if k == row:
+                    return lineno
+    return 4 + row
 
 
 def _raise_bad_row(path, delim, names):
@@ -249,6 +267,9 @@ def _unit_scale(path, unit, table, given, from_frame, what, flag):
         raise MeasuredDataError(f"{path}:3: {what} unit [{unit}]; allowed: "
                                 f"{', '.join(table)}")
     if given is not None:
+        if not (math.isfinite(given) and given > 0):
+            raise MeasuredDataError(f"{path}: {flag.split('(')[-1].rstrip(')')} gives a factor "
+                                    f"{given!r}; it must be a finite number > 0")
         return float(given)
     if table[unit] is not None:
         return table[unit]
@@ -300,6 +321,10 @@ def read_pivlab(paths, offset=(0.0, 0.0), scale=None, flip_y=True, px_per_frame_
             frame[n][iy, ix] = val
         frames.append(frame)
     xs, ys = grid[0], grid[1]
+    if xs.size < 2:
+        raise MeasuredDataError(f"{paths[0]}: the vectors lie on {xs.size} column (x = "
+                                f"{xs[0]:.6g} m); the profiles' bins need a field at least 2 "
+                                "columns wide")
     stack = {n: np.stack([fr[n] for fr in frames]) for n in frames[0]}
     n_valid = np.isfinite(stack["vy"]).sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -339,7 +364,7 @@ def pivlab_to_measured(field, lines_y, bin_width, band=None, x_range=None):
         if rows.size == 0:
             rows = np.array([int(np.argmin(np.abs(ys - y)))])
             if abs(ys[rows[0]] - y) > (dy if ys.size > 1 else 0.0):
-                raise ValueError(f"lines_y {y}: outside the PIV field (y from {ys[0]:.4g} "
+                raise MeasuredDataError(f"lines_y {y}: outside the PIV field (y from {ys[0]:.4g} "
                                  f"to {ys[-1]:.4g} m)")
         res = {}
         for comp in ("vy", "vx"):
@@ -378,4 +403,8 @@ def load_measured(paths, lines_y=None, bin_width=None, offset=None, scale=None, 
                                 ".bin_width)")
     field = read_pivlab(paths, offset=offset or (0.0, 0.0), scale=scale, flip_y=flip_y,
                         frame_dt=frame_dt)
-    return pivlab_to_measured(field, lines_y, bin_width)
+    try:
+        return pivlab_to_measured(field, lines_y, bin_width)
+    except MeasuredDataError as e:
+        raise MeasuredDataError(f"{paths[0]}: {e} (in rig coordinates: --piv-offset X0,Y0 "
+                                "places the image, --piv-flip-y/--no-piv-flip-y its y)") from None

@@ -31,7 +31,8 @@ from pathlib import Path
 from typing import Callable
 
 from fempic.case import Case, CaseError, apply_overrides, get_value
-from fempic.study.runner import label, runner, write_csv
+from fempic.errors import RunFailed
+from fempic.study.runner import attempt, label, runner, write_csv
 from fempic.study.sweep import measured_m_dot
 
 __all__ = ["calibrate", "calibrate_cmd", "plot_calibration", "secant_log"]
@@ -71,7 +72,7 @@ def calibrate(case: Case, target: float, param: str = "outlet.width", x0: float 
 
     def f(x):
         c = apply_overrides(case, {param: float(x)})   # CaseError for a value out of range
-        r = run(c, out / label(param, float(x)))
+        r = attempt(c, out / label(param, float(x)), run, log)
         results[float(x)] = r
         log(f"  {param} = {x:.6g}: m_dot = {r['m_dot']:.4g} +- {r['m_dot_err']:.2g} "
             f"kg/(m^2 s) ({r['m_dot'] / target - 1:+.1%} vs {target:g}), k = {r['k']:.3f}")
@@ -83,7 +84,16 @@ def calibrate(case: Case, target: float, param: str = "outlet.width", x0: float 
     def proportional(x, rel):                      # m_dot(x) = target (1 + rel), m_dot ~ x
         return x * (min(max(1.0 / (1.0 + rel), 1.0 / 3.0), 3.0) if rel > -1.0 else 3.0)
 
-    root = secant_log(f, x0, x1, tol, max_evals, lo=lo, hi=hi, second=proportional)
+    failed = {}
+    try:
+        root = secant_log(f, x0, x1, tol, max_evals, lo=lo, hi=hi, second=proportional)
+    except RunFailed as e:                 # the search ends at the runs made, said so
+        if not results:
+            raise
+        failed[str(e.run_dir)] = str(e)
+        log(f"calibrate: a run failed twice ({e}); the search ends at the {len(results)} "
+            "run(s) made")
+        root = _best([(x, r["m_dot"] / target - 1.0) for x, r in results.items()], tol)
     evals = [dict(x=x, rel=v, **{k: results[x][k] for k in
                                  ("m_dot", "m_dot_err", "k", "quasi_steady", "t_start",
                                   "separation_area", "stagnant_area", "run_dir")})
@@ -91,7 +101,7 @@ def calibrate(case: Case, target: float, param: str = "outlet.width", x0: float 
     best = results[root["x"]]
     rep = dict(param=param, target=float(target), tol=tol, x=root["x"], m_dot=best["m_dot"],
                m_dot_err=best["m_dot_err"], k=best["k"], converged=root["converged"],
-               evals=evals)
+               evals=evals, failed_runs=failed)
     if comm.rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         (out / "calibration.json").write_text(json.dumps(rep, indent=1, allow_nan=True))

@@ -53,6 +53,7 @@ from mpi4py import MPI
 
 from fempic.observe import observables as obs
 from fempic.case import CaseError, apply_overrides
+from fempic.errors import RunFailed
 from fempic.study.effects import (EFFECTS, apply_effects, camera_sample, camera_view, case_value,
                                   split_effects)
 from fempic.observe.measured import write_measured
@@ -332,9 +333,11 @@ def solver_candidates(case, names=None):
 def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3, max_runs=4,
              runs_dir=None, log=print):
     """The diagnosis of `case` against `measured` (MeasuredData); runs go to runs_dir (default
-    out/runs), where earlier runs of the same cases are reused.  run(case,
-    dir) -> run_summary (fempic.study.runner); names: the candidates to try (default all that
-    apply); refine: how many solver candidates are refined; max_runs: runs per refined
+    out/runs), where earlier runs of the same cases are reused.  run(case, dir) ->
+    run_summary: how one case is run (default fempic.study.runner.runner(reuse=True), the first
+    batch of runs then side by side in worker processes; a given run makes them one after the
+    other); a run that fails is retried once with another seed, one that fails twice is in
+    ``failed_runs``; names: the candidates to try (default all that apply); refine: how many solver candidates are refined; max_runs: runs per refined
     candidate beyond its probe.  Returns the diagnosis.json dict (interfaces.md)."""
     from fempic.study import runner as runs
     for what, v in (("--refine", refine), ("--max-runs", max_runs)):
@@ -345,6 +348,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         if unknown:
             raise CaseError(f"--candidates {','.join(unknown)}: unknown; allowed: "
                             f"{', '.join(EFFECTS)}")
+    batch_run = run                         # None: the first batch in worker processes
     run = run or runs.runner(reuse=True)
     if MPI.COMM_WORLD.rank != 0:
         log = lambda s: None                # noqa: E731  (one rank reports)
@@ -368,14 +372,24 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         q1 = EFFECTS[n].probe(q0)
         probes[n] = q1
         jobs.append((apply_effects(case, {n: q1}), runs_dir / f"{n}={q1:.6g}"))
-    todo = [j for j in jobs if runs.cached(*j) is None]      # earlier runs are reused
-    if MPI.COMM_WORLD.size == 1:
-        runs.run_many(todo, log=log)       # worker processes, as many at once as cores
-    else:
-        for c, d in todo:                   # under mpirun: one after the other on all ranks
-            run(c, d)
+    # earlier runs are reused; the others run as many at once as cores (serially launched)
+    # or one after the other on all ranks (mpirun); a run failing twice drops its candidate
     sums = [MPI.COMM_WORLD.bcast(runs.cached(c, d) if MPI.COMM_WORLD.rank == 0 else None)
             for c, d in jobs]
+    todo = [k for k, r in enumerate(sums) if r is None]
+    for k, r in zip(todo, runs.run_many([jobs[k] for k in todo], log=log, run=batch_run,
+                                        tolerate=True)):
+        sums[k] = r
+    for k in (0, 1):
+        if "failed" in sums[k]:
+            raise RunFailed(f"diagnose: the base case's run ({jobs[k][1]}) failed, so nothing "
+                            f"can be compared: {sums[k]['failed']}", jobs[k][1])
+    failed = {n: sums[2 + k]["failed"] for k, n in enumerate(cands) if "failed" in sums[2 + k]}
+    for n in failed:
+        log(f"diagnose: candidate {n} dropped, its probe run failed twice")
+    keep = [k for k, n in enumerate(cands) if n not in failed]
+    jobs, sums = jobs[:2] + [jobs[2 + k] for k in keep], sums[:2] + [sums[2 + k] for k in keep]
+    cands = {n: q for n, q in cands.items() if n not in failed}
     profs = [profiles_of(d) for _, d in jobs]
     models = [Model(sample(pr, pts), r["m_dot"]) for pr, r in zip(profs, sums)]
     base, reseed = models[0], models[1]
@@ -424,7 +438,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     order = sorted(cands, key=lambda n: results[n]["chi2"])[:max(0, refine)]
 
     def one(n):
-        return _refine(n, results[n], case, pts, metric, runs_dir, run, max_runs, log)
+        return _refine(n, results[n], case, pts, metric, runs_dir, run, max_runs, log, failed)
     if MPI.COMM_WORLD.size == 1:        # serial: the candidates' runs side by side (threads)
         from concurrent.futures import ThreadPoolExecutor
         with ThreadPoolExecutor(max_workers=runs.workers_for(len(order))) as pool:
@@ -449,9 +463,16 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         c = apply_effects(case, {cause: results[cause]["value"]})
         c = apply_overrides(c, {"particles.seed": case.particles.seed + 1})
         d = runs_dir / f"{cause}={results[cause]['value']:.6g}_seed2"
-        summ = run(c, d)
-        again = Model(sample(profiles_of(d), pts), summ["m_dot"])
-        devs.append((metric.vec(again) - metric.vec(results[cause]["model"])) / math.sqrt(2))
+        try:
+            summ = runs.attempt(c, d, run, log)
+        except RunFailed as e:              # the base's seed noise alone then
+            log(f"diagnose: the re-seeded run of the cause failed twice ({e}); its stderr "
+                "uses the base case's seed noise alone")
+            failed[f"{cause} (re-seeded)"] = str(e)
+        else:
+            again = Model(sample(profiles_of(d), pts), summ["m_dot"])
+            devs.append((metric.vec(again) - metric.vec(results[cause]["model"]))
+                        / math.sqrt(2))
     cand_out = []
     for rank, n in enumerate(ranked, 1):
         r, e = results[n], EFFECTS[n]
@@ -482,7 +503,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         cause=cause,
         fitted={} if cause == "none" else {cause: dict(value=results[cause]["value"],
                                                        stderr=results[cause]["stderr"])},
-        gain=gain, candidates=cand_out, confounded_with=confounded,
+        gain=gain, candidates=cand_out, confounded_with=confounded, failed_runs=failed,
         base=dict(chi2=chi2_0, score=chi2_0 / max(1, n_fit), mass_flux=base.m_dot,
                   values={n: q for n, q in cands.items()}),
         noise=dict(s_sim=s_sim, s_sim_m_dot=s_sim_m, s_level=s_level,
@@ -496,8 +517,10 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     return rep
 
 
-def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log):
-    """Stage 3 for one solver candidate: runs at the piecewise-linear model's minimum."""
+def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed):
+    """Stage 3 for one solver candidate: runs at the piecewise-linear model's minimum.  A run
+    that fails twice ends the refinement at the runs made (noted in `failed`)."""
+    from fempic.study import runner as runs
     e = EFFECTS[n]
     lo_u, hi_u = e.u_bounds()
     evals = list(res["evals"])
@@ -512,7 +535,12 @@ def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log):
         c = apply_effects(case, {n: q})
         d = runs_dir / f"{n}={q:.6g}"
         log(f"diagnose: refining {n} at {q:.6g}")
-        summ = run(c, d)
+        try:
+            summ = runs.attempt(c, d, run, log)
+        except RunFailed as e:
+            log(f"diagnose: refining {n} stopped, the run at {q:.6g} failed twice")
+            failed[f"{n}={q:.6g}"] = str(e)
+            break
         evals = sorted(evals + [(u, Model(sample(profiles_of(d), pts), summ["m_dot"]))],
                        key=lambda t: t[0])
         n_runs += 1
@@ -560,18 +588,19 @@ def report_md(rep, case_path):
                      f"{pv['stderr']:.2g} | {c['score']:.3g} | {c['delta_after']:.3f} | {how} |")
     lines += ["", f"Base case: chi^2/dof {rep['base']['score']:.3g}, m_dot "
               f"{rep['base']['mass_flux']:.1f} (measured {rep['data']['m_dot_measured']})."]
+    if rep.get("failed_runs"):
+        lines += ["", "Runs that failed twice (once more with another seed), left out:"]
+        lines += [f"- {what}: {why.splitlines()[0]}" for what, why in rep["failed_runs"].items()]
     return "\n".join(lines) + "\n"
 
 
 def diagnose_cmd(args):
     """`fempic diagnose`: diagnosis.json, diagnosis.md, diagnosis.png, candidates.png."""
     from fempic.observe import plots
-    from fempic.study import runner as runs
     from fempic.observe.output import write_json
     meas = args.measured_data
     args.out.mkdir(parents=True, exist_ok=True)
-    rep = diagnose(args.case, meas, args.out, run=runs.runner(reuse=True),
-                   names=args.candidates, hold_out=args.hold_out, refine=args.refine,
+    rep = diagnose(args.case, meas, args.out, names=args.candidates, hold_out=args.hold_out, refine=args.refine,
                    max_runs=args.max_runs, runs_dir=args.runs)
     models = rep.pop("_models")
     if MPI.COMM_WORLD.rank == 0:

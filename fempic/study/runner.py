@@ -7,6 +7,12 @@ run one after the other in this process on all N ranks.  Each run directory keep
 `cached` reads (case.toml and study_run.json), so a study that is interrupted or extended does
 not repeat work.
 
+A run that fails (a diverged solve, a lost parcel, a crashed worker) is made once more with
+another particle seed (`attempt`: particles.seed + RETRY_SEED_OFFSET, the same directory); its
+summary then says ``retried_with_seed``.  A run that fails again is a RunFailed naming both
+failures; `run_many(..., tolerate=True)` puts ``{"failed": message, "run_dir": ...}`` in its
+place and goes on, so that a study can report it.
+
 `run_summary` takes plain dicts (a run's summary.json) so it is tested without running anything.
 """
 from __future__ import annotations
@@ -22,11 +28,16 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from fempic.case import Case, case_to_toml
+from fempic.case import Case, CaseError, apply_overrides, case_to_toml
+from fempic.errors import MassBalanceError, RunFailed, SolverError
 
 __all__ = ["run_summary", "read_profile", "run_one", "run_many", "runner", "cached",
-           "workers_for", "write_csv", "label", "mid_line"]
+           "workers_for", "write_csv", "label", "mid_line", "attempt", "RETRY_SEED_OFFSET"]
 
+#: a failed run is made once more with particles.seed + this
+RETRY_SEED_OFFSET = 1000
+#: what a run's failure raises (here or in a worker process): retried once
+RUN_ERRORS = (RunFailed, SolverError, MassBalanceError)
 
 
 def mid_line(case: Case) -> float:
@@ -110,9 +121,37 @@ def _run_subprocess(case: Case, run_dir: Path) -> dict:
                             stderr=subprocess.STDOUT, env=env).returncode
     if rc != 0:
         tail = log.read_text(errors="replace").splitlines()[-15:]
-        raise RuntimeError(f"run in {run_dir} failed (exit {rc}); end of {log}:\n"
-                           + "\n".join(tail))
+        raise RunFailed(f"run in {run_dir} failed (exit {rc}); end of {log}:\n"
+                        + "\n".join(tail), run_dir)
     return json.loads((run_dir / "study_run.json").read_text())
+
+
+def _first_line(e: BaseException) -> str:
+    lines = [ln for ln in str(e).splitlines() if ln.strip()]
+    last = lines[-1] if lines else ""
+    return (last if isinstance(e, RunFailed) else f"{type(e).__name__}: {last}")[:300]
+
+
+def attempt(case: Case, run_dir, do: Callable[[Case, Path], dict],
+            log: Callable[[str], None] = print) -> dict:
+    """do(case, run_dir); if that fails, once more with particles.seed + RETRY_SEED_OFFSET (a
+    failure at a floating-point edge is not met again by other parcels); a second failure is
+    a RunFailed naming both.  A case the validation refuses is not retried (RunFailed at once)."""
+    try:
+        return do(case, Path(run_dir))
+    except CaseError as e:
+        raise RunFailed(f"run {run_dir}: {e}", run_dir) from None
+    except RUN_ERRORS as e:
+        first = _first_line(e)
+    seed = case.particles.seed + RETRY_SEED_OFFSET
+    log(f"run {run_dir} failed ({first}); once more with particles.seed = {seed}")
+    try:
+        res = do(apply_overrides(case, {"particles.seed": seed}), Path(run_dir))
+    except RUN_ERRORS as e:
+        raise RunFailed(f"run {run_dir} failed twice: with particles.seed = "
+                        f"{case.particles.seed}: {first}; with {seed}: {_first_line(e)}",
+                        run_dir) from None
+    return dict(res, retried_with_seed=seed)
 
 
 def workers_for(n_runs: int, comm_size: int = 1) -> int:
@@ -124,25 +163,36 @@ def workers_for(n_runs: int, comm_size: int = 1) -> int:
     return max(1, min(cap, n_runs))
 
 
-def run_many(jobs: Sequence[tuple[Case, Path]], comm=None, log: Callable[[str], None] = print
+def run_many(jobs: Sequence[tuple[Case, Path]], comm=None, log: Callable[[str], None] = print,
+             run: Callable[[Case, Path], dict] | None = None, tolerate: bool = False
              ) -> list[dict]:
-    """Run each (case, run_dir); results in the order given (see the module docstring)."""
+    """Run each (case, run_dir), each failure retried once (`attempt`); results in the order
+    given (see the module docstring).  run: how one case is run (default: worker processes
+    when launched serially, here on all ranks under mpirun); tolerate: a run that failed twice
+    gives ``{"failed": message, "run_dir": ...}`` in its place instead of a RunFailed."""
     from mpi4py import MPI
     comm = MPI.COMM_WORLD if comm is None else comm
-    n = workers_for(len(jobs), comm.size)
-    if n == 1:              # under mpirun, or a single run / core: here, one after the other
-        out = []
-        for case, d in jobs:
-            if comm.rank == 0:
-                log(f"run {d} on {comm.size} rank(s)")
-            out.append(run_one(case, d, comm))
-        return out
-    log(f"{len(jobs)} runs, {n} at a time (worker processes)")
+    n = 1 if run is not None else workers_for(len(jobs), comm.size)
+    if run is None:
+        run = (lambda c, d: run_one(c, d, comm)) if n == 1 else _run_subprocess
 
     def one(job):
-        res = _run_subprocess(job[0], Path(job[1]))
-        log(f"  done {job[1]}: m_dot = {res['m_dot']:.4g} kg/(m^2 s), k = {res['k']:.3g}")
+        case, d = job
+        if n == 1 and comm.rank == 0:
+            log(f"run {d} on {comm.size} rank(s)")
+        try:
+            res = attempt(case, d, run, log)
+        except RunFailed as e:
+            if not tolerate:
+                raise
+            log(f"  failed {d}: {e}")
+            return {"failed": str(e), "run_dir": str(d)}
+        if n > 1:
+            log(f"  done {d}: m_dot = {res['m_dot']:.4g} kg/(m^2 s), k = {res['k']:.3g}")
         return res
+    if n == 1:              # under mpirun, a single run / core, or a given run: in order
+        return [one(j) for j in jobs]
+    log(f"{len(jobs)} runs, {n} at a time (worker processes)")
     with ThreadPoolExecutor(max_workers=n) as pool:
         return list(pool.map(one, jobs))
 

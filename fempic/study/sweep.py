@@ -25,6 +25,7 @@ import numpy as np
 
 from fempic.case import Case, CaseError, apply_overrides, get_value
 from fempic.observe import observables as obs
+from fempic.errors import RunFailed
 from fempic.study.runner import label, mid_line, run_many, write_csv
 
 __all__ = ["SWEEP_COLUMNS", "sweep", "sweep_cases", "sweep_rows", "sweep_cmd", "sensitivity",
@@ -48,8 +49,12 @@ def sweep_cases(case: Case, param: str, values: Sequence[Any], out: Path
 
 
 def sweep_rows(values: Sequence[Any], results: Sequence[Mapping]) -> list[dict]:
-    """The sweep.csv rows: {value, *SWEEP_COLUMNS} per run."""
-    return [dict(value=v, **{c: r.get(c) for c in SWEEP_COLUMNS}) for v, r in zip(values, results)]
+    """The sweep.csv rows: {value, *SWEEP_COLUMNS, failed} per run; a run that failed twice
+    has NaN figures and its reason in ``failed`` (empty for the others)."""
+    nan = float("nan")
+    return [dict(value=v, **{c: r.get(c, r.get("run_dir") if c == "run_dir" else nan)
+                             for c in SWEEP_COLUMNS}, failed=r.get("failed", ""))
+            for v, r in zip(values, results)]
 
 
 def sweep(case: Case, param: str, values: Sequence[Any], out, measured_m_dot=None, comm=None,
@@ -61,18 +66,19 @@ def sweep(case: Case, param: str, values: Sequence[Any], out, measured_m_dot=Non
     jobs = sweep_cases(case, param, values, out)
     if comm.rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-    results = run_many(jobs, comm, log=log)
+    results = run_many(jobs, comm, log=log, tolerate=True)
     rows = sweep_rows(values, results)
     if comm.rank == 0:
         write_csv(out / "sweep.csv", rows)
         (out / "sweep.json").write_text(json.dumps(
             dict(param=param, values=list(values), runs=results), indent=1, allow_nan=True))
         numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
-        if numeric:
+        good = [(v, r) for v, r in zip(values, results) if "failed" not in r]
+        if numeric and good:
             from fempic.observe import plots
-            profiles = {v: (r["profile_x"], r["profile_vy"]) for v, r in zip(values, results)}
-            plots.plot_sweep(param, list(values), profiles, [r["k"] for r in results],
-                             [r["m_dot"] for r in results], out / "sweep.png",
+            profiles = {v: (r["profile_x"], r["profile_vy"]) for v, r in good}
+            plots.plot_sweep(param, [v for v, _ in good], profiles, [r["k"] for _, r in good],
+                             [r["m_dot"] for _, r in good], out / "sweep.png",
                              m_dot_measured=measured_m_dot)
     return rows
 
@@ -94,9 +100,10 @@ def sweep_cmd(args) -> int:
         print(f"{args.param:>16} {'m_dot':>10} {'k':>7} {'stag. area':>11} {'sep. area':>10}")
         for r in rows:
             print(f"{r['value']!s:>16} {r['m_dot']:10.4g} {r['k']:7.3f} "
-                  f"{r['stagnant_area']:11.3g} {r['separation_area']:10.3g}")
+                  f"{r['stagnant_area']:11.3g} {r['separation_area']:10.3g}"
+                  + ("   failed twice" if r["failed"] else ""))
         print(f"wrote {Path(args.out) / 'sweep.csv'} and sweep.png")
-    return 0
+    return 0 if not any(r["failed"] for r in rows) else 1
 
 
 # ----------------------------------------------------------------------------------------------
@@ -176,12 +183,20 @@ def sensitivity(case: Case, params: Sequence[str], rel: float, out, comm=None, l
     jobs, skipped = sensitivity_cases(case, params, rel, out)
     if comm.rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-    results = run_many([(c, d) for _, _, c, d in jobs], comm, log=log)
+    results = run_many([(c, d) for _, _, c, d in jobs], comm, log=log, tolerate=True)
+    for r, (name, _, _, d) in zip(results[:2], jobs):
+        if "failed" in r:
+            raise RunFailed(f"sensitivity: the {name} run ({d}) failed, so no sensitivity can "
+                            f"be measured: {r['failed']}", d)
     base, reseed = results[0], results[1]
     noise = noise_floor(base, reseed, rel)
     entries = []
+    for (name, sq, _, _), r in zip(jobs[2:], results[2:]):
+        if "failed" in r:                   # a side whose run failed twice: left out, said so
+            skipped.setdefault(name, []).append(dict(sigma_q=sq, reason=r["failed"]))
     for p in params:
-        runs = {sq: r for (name, sq, _, _), r in zip(jobs, results) if name == p}
+        runs = {sq: r for (name, sq, _, _), r in zip(jobs, results)
+                if name == p and "failed" not in r}
         e = sensitivity_entry(p, float(get_value(case, p)), base, runs, noise)
         e["skipped"] = skipped.get(p, [])
         entries.append(e)
