@@ -60,7 +60,12 @@ def fuzz(kind: str, n: int) -> dict:
               suppress_health_check=list(HealthCheck))
     @given(strategy)
     def prop(x):
-        code, err = run(x)
+        try:
+            code, err = run(x)
+        except Exception as e:               # escaped fempic: the worst failure
+            bad.append(dict(exception="".join(traceback.format_exception(e, limit=-4))[-3000:],
+                            input=repr(x)[:1500]))
+            raise
         counts[code] += 1
         try:
             assert_clean_exit(code, err)
