@@ -17,7 +17,6 @@ import argparse
 import collections
 import json
 import sys
-import tempfile
 import time
 import traceback
 from pathlib import Path
@@ -29,25 +28,18 @@ sys.path.insert(0, str(ROOT / "tests"))
 from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
 
 from _fuzz_inputs import (CSV, PIV_ARGS, PIVLAB, SMALL, assert_clean_exit,  # noqa: E402
-                          case_documents, check_status, csv_edits, set_strings, spliced_text)
-
-
-def _with_file(text, suffix, argv_of):
-    with tempfile.NamedTemporaryFile("w", suffix=suffix, encoding="utf-8",
-                                     errors="surrogatepass") as f:
-        f.write(text)
-        f.flush()
-        return check_status(argv_of(f.name))
+                          case_documents, check_status, csv_edits, set_strings, spliced_text,
+                          status_on_file)
 
 
 KINDS = {
-    "case_file": (case_documents(), lambda doc: _with_file(doc, ".toml", lambda p: [p])),
+    "case_file": (case_documents(), lambda doc: status_on_file(doc, ".toml", lambda p: [p])),
     "case_text": (spliced_text(SMALL.read_text()),
-                  lambda doc: _with_file(doc, ".toml", lambda p: [p])),
+                  lambda doc: status_on_file(doc, ".toml", lambda p: [p])),
     "set": (st.lists(set_strings, min_size=1, max_size=3),
             lambda sets: check_status([SMALL, *[a for s in sets for a in ("--set", s)]])),
     "measured": (st.one_of(csv_edits(CSV), csv_edits(PIVLAB)),
-                 lambda text: _with_file(text, ".txt", lambda p: [SMALL, "--measured", p,
+                 lambda text: status_on_file(text, ".txt", lambda p: [SMALL, "--measured", p,
                                                                   *PIV_ARGS])),
 }
 

@@ -216,6 +216,7 @@ def provenance(comm, argv=None) -> dict:
     import dolfinx
     import numba
     import petsc4py
+    from petsc4py import PETSc
     import fempic
     commit = None
     try:
@@ -228,6 +229,7 @@ def provenance(comm, argv=None) -> dict:
         commit = None
     return {"fempic": fempic.__version__, "git_commit": commit or None,
             "dolfinx": dolfinx.__version__, "petsc4py": petsc4py.__version__,
+            "petsc": ".".join(map(str, PETSc.Sys.getVersion())),
             "numpy": np.__version__, "numba": numba.__version__,
             "python": sys.version.split()[0],
             "command_line": list(sys.argv if argv is None else argv), "ranks": comm.size,

@@ -12,6 +12,7 @@ import contextlib
 import io
 import json
 import math
+import tempfile
 from pathlib import Path
 
 from hypothesis import strategies as st
@@ -146,6 +147,18 @@ def check_status(argv) -> tuple[int, str]:
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
         code = main(["check", *map(str, argv)])
     return code, err.getvalue()
+
+
+def status_on_file(text: str, suffix: str, argv_of) -> tuple[int, str]:
+    """check_status(argv_of(path)) with `text` written to a temporary file at path."""
+    f = tempfile.NamedTemporaryFile("w", suffix=suffix, delete=False, encoding="utf-8",
+                                    errors="surrogatepass")
+    with f:
+        f.write(text)
+    try:
+        return check_status(argv_of(f.name))
+    finally:
+        Path(f.name).unlink()
 
 
 def assert_clean_exit(code: int, err: str) -> None:

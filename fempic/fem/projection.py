@@ -16,7 +16,7 @@ Conservative smoothing (`filter`): with K the P1 stiffness matrix and length L, 
 Since K 1 = 0, sum_i m_i q_s,i = sum_i m_i q_i: the integral is kept (a constant shift after the
 solve removes the solver residual's share); M_L + L^2 K is an M-matrix on meshes without
 obtuse angles, so q_s >= 0 there.  L is the filter length (m): the kernel's width.  The matrix
-does not change: it is factorised once (Cholesky: PETSc's own in serial, MUMPS in parallel;
+does not change: it is factorised once (Cholesky: PETSc's own in serial; SuperLU_DIST in parallel;
 ``[solver.filter]`` chooses another solver) and each filter is a back-substitution.
 """
 from __future__ import annotations

@@ -383,9 +383,8 @@ class ImplicitPacking(Packing):
             return
         from fempic.fem import compat
         if self._direct is None:
-            self._direct = compat.ksp(self._comm, f"fempic_packing_direct_{id(self)}_", {
-                "ksp_type": "preonly", "pc_type": "lu",
-                "pc_factor_mat_solver_type": "mumps"})
+            self._direct = compat.ksp(self._comm, f"fempic_packing_direct_{id(self)}_",
+                                      compat.direct_solver(self._comm, symmetric=False))
         self._direct.setOperators(self._J)
         self._direct.solve(self._b, self._x)
         self.direct_fallbacks += 1
