@@ -383,8 +383,11 @@ class ImplicitPacking(Packing):
             return
         from fempic.fem import compat
         if self._direct is None:
+            # SuperLU_DIST on any number of ranks: its pivoting factorises this nearly singular
+            # J (PETSc's own LU does not), and it repeats bit for bit (MUMPS in parallel not)
             self._direct = compat.ksp(self._comm, f"fempic_packing_direct_{id(self)}_",
-                                      compat.direct_solver(self._comm, symmetric=False))
+                                      {"ksp_type": "preonly", "pc_type": "lu",
+                                       "pc_factor_mat_solver_type": "superlu_dist"})
         self._direct.setOperators(self._J)
         self._direct.solve(self._b, self._x)
         self.direct_fallbacks += 1
