@@ -300,9 +300,11 @@ class _Signals:
 
 
 def run_case(case: Case, out_dir=None, comm=MPI.COMM_WORLD, progress=True, write_fields=True,
-             overwrite=False, restart=None, strict=False, argv=None):
+             overwrite=False, restart=None, strict=False, argv=None, write_plots=True):
     """Run `case`; write the outputs to out_dir (if given); return the summary dict.
 
+    write_fields: the XDMF time series (fields.xdmf, parcels.xdmf); write_plots: the PNGs
+    (a study's runs leave both out: their data files are what the study reads).
     restart: a run directory with a checkpoint to continue from (the outputs go there too);
     overwrite: replace the outputs of an earlier run in out_dir (else that is a CaseError);
     strict: a solve that does not converge stops the run (SolverError, as a diverged gas
@@ -365,7 +367,7 @@ def run_case(case: Case, out_dir=None, comm=MPI.COMM_WORLD, progress=True, write
                 if bar is not None:
                     bar.close()
                 ck = last["checkpoint"]
-                _finish(sim, observer, out, case, prov, t_wall, fields, parcels_out,
+                _finish(sim, observer, out, case, prov, t_wall, fields, parcels_out, write_plots,
                         interrupted={"solver_error": str(e)})
                 raise SolverError(f"step {sim.nstep + 1} (t = {sim.t + case.time.dt:.6g} s): "
                                   f"{e}; the last checkpoint: "
@@ -377,7 +379,7 @@ def run_case(case: Case, out_dir=None, comm=MPI.COMM_WORLD, progress=True, write
                     bar.close()
                 ck = last["checkpoint"]
                 msg = f"{'; '.join(sim.health.failed_now)} did not converge (--strict)"
-                _finish(sim, observer, out, case, prov, t_wall, fields, parcels_out,
+                _finish(sim, observer, out, case, prov, t_wall, fields, parcels_out, write_plots,
                         interrupted={"solver_error": msg})
                 raise SolverError(f"step {sim.nstep} (t = {sim.t:.6g} s): {msg}; the last "
                                   f"checkpoint: "
@@ -396,7 +398,7 @@ def run_case(case: Case, out_dir=None, comm=MPI.COMM_WORLD, progress=True, write
                 else signals.caught
             if caught:
                 path = checkpoint()
-                _finish(sim, observer, out, case, prov, t_wall, fields, parcels_out,
+                _finish(sim, observer, out, case, prov, t_wall, fields, parcels_out, write_plots,
                         interrupted={"signal": signal.Signals(caught).name})
                 raise RunInterrupted(f"{signal.Signals(caught).name} at step {sim.nstep} (t = "
                                      f"{sim.t:.6g} s): checkpoint {path}, partial summary "
@@ -411,10 +413,11 @@ def run_case(case: Case, out_dir=None, comm=MPI.COMM_WORLD, progress=True, write
         bar.close()
     if case.output.checkpoint_every > 0:
         checkpoint()
-    return _finish(sim, observer, out, case, prov, t_wall, fields, parcels_out)
+    return _finish(sim, observer, out, case, prov, t_wall, fields, parcels_out, write_plots)
 
 
-def _finish(sim, observer, out, case, prov, t_wall, fields, parcels_out, interrupted=None):
+def _finish(sim, observer, out, case, prov, t_wall, fields, parcels_out, plots=True,
+            interrupted=None):
     """The summary and the outputs of the run so far."""
     comm = sim.comm
     if fields is not None:
@@ -435,7 +438,7 @@ def _finish(sim, observer, out, case, prov, t_wall, fields, parcels_out, interru
             _write_mean_fields(out, sim, observer, summary["sampling_window"][0])
         if comm.rank == 0:
             if rows is not None:
-                write_outputs(out, case, summary, rows, field, sim.discharge.meter)
+                write_outputs(out, case, summary, rows, field, sim.discharge.meter, plots)
             write_m_dot_csv(out / "m_dot.csv", case, sim, observer)
             if "timing" in summary:
                 summary["timing"]["io"] += _time.perf_counter() - tic
@@ -480,12 +483,15 @@ def write_m_dot_csv(path, case, sim, observer):
                      f"{int(row[3]) if np.isfinite(row[3]) else ''}\n")
 
 
-def write_outputs(out, case, summary, rows, field, meter):
-    """profiles.csv (as measured data) and the PNG plots."""
-    from fempic.observe import measured, plots
+def write_outputs(out, case, summary, rows, field, meter, with_plots=True):
+    """profiles.csv (as measured data) and the PNG plots (with_plots)."""
+    from fempic.observe import measured
     meta = {"mass_flux": summary["mass_flux"], "mass_flux_err": summary["mass_flux_err"],
             "k": summary["k"], "source": "fempic run"}
     measured.write_profiles_csv(out / "profiles.csv", rows, meta)
+    if not with_plots:
+        return
+    from fempic.observe import plots
     plots.plot_profiles(rows, None, out / "profiles.png")
     zones = dict(summary["zones"] or {}, masks=field.get("zone_masks") or {})
     plots.plot_field(field, case.obstacle, zones, out / "field.png")

@@ -1,11 +1,12 @@
 """Running cases for a study: one run, many runs side by side, and reuse of runs already made.
 
 How the runs are executed (`run_many`, `runner`): serially launched (one MPI process), the runs
-go to min(os.cpu_count(), n) worker processes at a time, each a fresh `python` process with its
-own MPI singleton (MPI.COMM_WORLD of size 1, so MPI is never forked); under `mpirun -n N` they
-run one after the other in this process on all N ranks.  Each run directory keeps the record
-`cached` reads (case.toml and study_run.json), so a study that is interrupted or extended does
-not repeat work.
+go to min(os.cpu_count(), n) worker processes at a time, each a `python` process started fresh
+with its own MPI singleton (MPI.COMM_WORLD of size 1, so MPI is never forked) and kept for the
+study's next run (the imports, meshing library and compiled kernels loaded once); under
+`mpirun -n N` they run one after the other in this process on all N ranks.  Each run directory
+keeps the record `cached` reads (case.toml and study_run.json), so a study that is interrupted
+or extended does not repeat work.
 
 A run that fails (a diverged solve, a lost parcel, a crashed worker) is made once more with
 another particle seed (`attempt`: particles.seed + RETRY_SEED_OFFSET, the same directory); its
@@ -17,11 +18,13 @@ place and goes on, so that a study can report it.
 """
 from __future__ import annotations
 
+import atexit
 import csv
 import json
 import os
 import subprocess
 import sys
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -87,13 +90,14 @@ def run_summary(summary: Mapping[str, Any], profile=None, run_dir=None) -> dict:
 
 
 def run_one(case: Case, run_dir, comm=None, progress=False) -> dict:
-    """Run `case` in this process (fempic.run.run_case, no XDMF fields) -> run_summary(...);
+    """Run `case` in this process (fempic.run.run_case, no XDMF time series, no PNGs) ->
+    run_summary(...);
     the run directory keeps the record `cached` reads: case.toml and study_run.json."""
     from mpi4py import MPI
     from fempic.run import run_case
     comm = MPI.COMM_WORLD if comm is None else comm
     summary = run_case(case, run_dir, comm=comm, progress=progress, write_fields=False,
-                       overwrite=True)
+                       write_plots=False, overwrite=True)
     out = None
     if comm.rank == 0:
         out = run_summary(summary, read_profile(run_dir, mid_line(case)), run_dir)
@@ -103,26 +107,106 @@ def run_one(case: Case, run_dir, comm=None, progress=False) -> dict:
 
 
 def _run_file(toml_path, run_dir):
-    """Worker-process entry: run the case file `toml_path` into run_dir (MPI singleton)."""
+    """Run the case file `toml_path` into run_dir in this process (MPI singleton)."""
     from fempic.case import load_case
     run_one(load_case(toml_path), run_dir)
 
 
+def _serve():
+    """A worker process's loop: one ``case.toml<TAB>run_dir`` line per run on stdin; the run's
+    output (Python's and PETSc's) goes to run_dir/run.log; one line ``ok`` or ``failed`` back
+    on the original stdout per run.  Ends when stdin closes."""
+    import traceback
+    reply = os.fdopen(os.dup(1), "w", buffering=1)
+    for line in sys.stdin:
+        toml, run_dir = line.rstrip("\n").split("\t")
+        sys.stdout.flush()
+        sys.stderr.flush()
+        saved = os.dup(1), os.dup(2)
+        status = "failed"
+        with open(Path(run_dir) / "run.log", "w") as log:
+            os.dup2(log.fileno(), 1)
+            os.dup2(log.fileno(), 2)
+            try:
+                _run_file(toml, run_dir)
+                status = "ok"
+            except BaseException:               # reported to the study, which retries it
+                traceback.print_exc()
+            finally:
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os.dup2(saved[0], 1)
+                os.dup2(saved[1], 2)
+                for fd in saved:
+                    os.close(fd)
+        reply.write(status + "\n")
+
+
+class _Worker:
+    """A `python` process running `_serve`: fresh (its own MPI singleton, never forked),
+    kept for the next run so that the imports and compiled kernels are loaded once."""
+
+    def __init__(self):
+        env = {k: v for k, v in os.environ.items()
+               if not k.startswith(("OMPI_COMM_WORLD", "PMIX_", "OMPI_MCA_ess"))}
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", "from fempic.study.runner import _serve; _serve()"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, text=True, bufsize=1)
+
+    def run(self, toml: Path, run_dir: Path) -> bool:
+        """True if the run succeeded; False if it failed or the process died (then the
+        worker is not reused: `alive` is False)."""
+        try:
+            self.proc.stdin.write(f"{toml}\t{run_dir}\n")
+            self.proc.stdin.flush()
+            answer = self.proc.stdout.readline().strip()
+        except (BrokenPipeError, OSError):
+            answer = ""
+        return answer == "ok"
+
+    @property
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def close(self):
+        try:
+            self.proc.stdin.close()
+            self.proc.wait(timeout=30)
+        except (OSError, subprocess.TimeoutExpired):
+            self.proc.kill()
+
+
+_IDLE: list[_Worker] = []
+_IDLE_LOCK = threading.Lock()
+
+
+@atexit.register
+def _close_workers():
+    with _IDLE_LOCK:
+        while _IDLE:
+            _IDLE.pop().close()
+
+
 def _run_subprocess(case: Case, run_dir: Path) -> dict:
+    """Run `case` in an idle worker process (a new one if none is idle); its output in
+    run_dir/run.log.  A worker whose run crashed it is replaced."""
     run_dir.mkdir(parents=True, exist_ok=True)
     toml = run_dir / "case.toml"
     toml.write_text(case_to_toml(case))
     log = run_dir / "run.log"
-    code = ("import sys; from fempic.study.runner import _run_file; _run_file(sys.argv[1], sys.argv[2])")
-    env = {k: v for k, v in os.environ.items()
-           if not k.startswith(("OMPI_COMM_WORLD", "PMIX_", "OMPI_MCA_ess"))}
-    with open(log, "w") as f:
-        rc = subprocess.run([sys.executable, "-c", code, str(toml), str(run_dir)], stdout=f,
-                            stderr=subprocess.STDOUT, env=env).returncode
-    if rc != 0:
-        tail = log.read_text(errors="replace").splitlines()[-15:]
-        raise RunFailed(f"run in {run_dir} failed (exit {rc}); end of {log}:\n"
-                        + "\n".join(tail), run_dir)
+    with _IDLE_LOCK:
+        worker = _IDLE.pop() if _IDLE else None
+    if worker is None or not worker.alive:
+        worker = _Worker()
+    ok = worker.run(toml, run_dir)
+    if worker.alive:
+        with _IDLE_LOCK:
+            _IDLE.append(worker)
+    if not ok:
+        rc = worker.proc.returncode
+        how = "failed" if rc is None else f"failed (the worker process ended with exit {rc})"
+        tail = log.read_text(errors="replace").splitlines()[-15:] if log.is_file() else []
+        raise RunFailed(f"run in {run_dir} {how}; end of {log}:\n" + "\n".join(tail), run_dir)
     return json.loads((run_dir / "study_run.json").read_text())
 
 

@@ -1,7 +1,7 @@
 """Parameter studies: `fempic sweep` and `fempic sensitivity` (the paper's Figs 7-10).
 
 sweep        one run per value of one case key; DIR/sweep.csv (value, m_dot, k, zones, ...),
-             DIR/<key>=<value>/ (each run's summary.json, profiles.csv, plots), DIR/sweep.png
+             DIR/<key>=<value>/ (each run's summary.json, profiles.csv, m_dot.csv), DIR/sweep.png
              (fempic.observe.plots.plot_sweep: profiles per value, k and m_dot against the value).
 sensitivity  for each parameter q the runs at q (1 + rel) and q (1 - rel) against the base case:
              S_v = sqrt(mean_i sigma_vi^2) / |sigma_q|  (eq. 11, sigma_vi the relative change of
