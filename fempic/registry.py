@@ -171,6 +171,11 @@ class Model:
     coefficients: ClassVar[tuple[Coefficient, ...]] = ()
 
     @classmethod
+    def check_together(cls, coeffs: Mapping[str, Any]) -> None:
+        """A CaseError if the coefficients (each already in its range) do not go together,
+        e.g. a lower bound above an upper one; the default: any combination is allowed."""
+
+    @classmethod
     def all_coefficients(cls) -> dict[str, Coefficient]:
         """Every coefficient the model reads, its bases' first (name -> Coefficient)."""
         out: dict[str, Coefficient] = {}
@@ -249,6 +254,7 @@ class Family:
         for key, c in specs.items():
             if key not in out and c.default is not None:
                 out[key] = c.default
+        self.get(name).check_together(out)
         return name, {k: out[k] for k in specs if k in out}
 
     def _unknown(self, name, key, value, specs) -> CaseError:
@@ -284,7 +290,7 @@ FAMILY_MODULES: dict[str, tuple[str, ...]] = {
     "damping": ("fempic.models.damping",),
     "walls": ("fempic.particles.walls",),
     "projection": ("fempic.fem.projection",),
-    "frictional": ("fempic.models.frictional",),
+    "frictional": ("fempic.models.frictional", "fempic.models.rheology"),
 }
 
 _FAMILIES: dict[str, Family] = {}

@@ -31,10 +31,12 @@ One step, dt, in the order the data flows (paper eqs 1-9):
    eps_p) and its position moves by dt du, the same du: the velocity a parcel keeps is the
    one it moved with (a displacement that differs from the velocity leaves a still bed with a
    stored velocity; docs/coupling.md).
-   Optional model extension (``frictional.model = "schaeffer"`` or ``"coulomb"``,
-   fempic.models.frictional): the Coulomb shear stress of the dense bed, sin(phi_f) phi at yield with
-   this step's phi, implicit vector solves on P1 for the mass-averaged particle velocity
-   (regularised: one; rate independent: augmented-Lagrangian iterations); its FLIP increment
+   Optional model extension (``frictional.model = "schaeffer"``, ``"coulomb"`` or
+   ``"mu_i"``, fempic.models.frictional and fempic.models.rheology): the frictional shear
+   stress of the dense bed, mu_y phi at yield with this step's phi (Coulomb: mu_y =
+   sin(phi_f); mu(I): mu_s, plus its rate-dependent viscosity), implicit vector solves on P1
+   for the mass-averaged particle velocity (regularised: one; the others:
+   augmented-Lagrangian iterations); its FLIP increment
    dv acts on the packed velocity here and the parcels move by dt dv.  After the packing, not
    before the move: the packing's correction is a potential flow, isotropic and frictionless,
    so applied after the friction it would undo the rigidity of a region below yield
@@ -159,7 +161,8 @@ class Simulation:
                                                 d=par.diameter)
         self.frictional = family("frictional").create(
             case.frictional, proj=self.proj, facet_tags=self.domain.facet_tags, tags=TAGS,
-            interp=self.interp, stress=self.stress, petsc_options=solver.frictional)
+            interp=self.interp, stress=self.stress, petsc_options=solver.frictional,
+            diameter=case.particles.diameter, rho_p=case.particles.density)
         # The silo above the inlet is full: parcels pushed up meet material, so for the parcels
         # the inlet is a wall (the gas sees ambient pressure there); they leave only below.
         self.walls = family("walls").create(case.walls, wall_tags=bnd["particle_walls"],

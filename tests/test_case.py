@@ -239,3 +239,8 @@ def test_every_key_is_documented():
     for section, table in case_to_dict(case).items():
         for key in table:
             assert f"`{section}.{key}`" in doc, f"{section}.{key} missing from the docs"
+    from fempic.registry import families           # and every coefficient of every model
+    for name, fam in families().items():
+        for model, cls in fam.models.items():
+            for key in cls.all_coefficients():
+                assert f"`{name}.{key}`" in doc, f"{name}.{key} ({model}) missing from the docs"

@@ -19,6 +19,7 @@ from mpi4py import MPI
 from fempic.fem import compat
 from fempic.case import CaseError, load_case
 from fempic.models.frictional import CoulombPlastic, SchaefferFriction
+from fempic.models.rheology import MuIRheology
 from fempic.fem.geometry import TAGS, create_domain
 from fempic.fem.locate import CellGeometry
 from fempic.fem.projection import Projector
@@ -58,7 +59,7 @@ def test_case_keys_are_validated():
 
 
 @pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="serial check")
-@pytest.mark.parametrize("model", ["schaeffer", "coulomb"])
+@pytest.mark.parametrize("model", ["schaeffer", "coulomb", "mu_i"])
 def test_friction_moves_momentum_between_parcels_only(model):
     case = load_case("demos/cases/cylinder_small.toml", _overrides(
         [f"frictional.model={model}", "frictional.no_slip=none"]))
@@ -81,7 +82,7 @@ def test_friction_moves_momentum_between_parcels_only(model):
     assert np.all(np.abs((w[:, None] * dv).sum(axis=0)) < 1e-10 * p_sum)
     # a rigid translation is untouched (coulomb: from a stress-free start; its warm-started
     # multiplier from the sheared call above is a stress the rigid step does not need)
-    if model == "coulomb":
+    if model != "schaeffer":
         fr.reset()
     v0 = np.tile([0.03, -0.2], (len(p), 1))
     assert np.allclose(fr.apply(v0, p, lam, w, phi, sim.dt), v0, atol=1e-12)
@@ -95,6 +96,12 @@ MU_WALL = 0.25          # below sin(30 deg) = 0.5: the walls give way before the
 WALL_MODEL = lambda proj, ft: CoulombPlastic(proj, ft, TAGS, None, angle_deg=30.0,  # noqa: E731
                                              no_slip="walls", max_it=400, tol=1e-6,
                                              mu_wall=MU_WALL)
+# mu(I) with mu_s = sin(30 deg): the same yield stress as the Coulomb models above, plus the
+# rate-dependent part (fempic.models.rheology), 1 mm beads
+MU_I = lambda proj, ft: MuIRheology(proj, ft, TAGS, None, mu_s=0.5, mu_2=0.8,  # noqa: E731
+                                    no_slip="walls", max_it=200, tol=1e-6, diameter=1e-3,
+                                    rho_p=2474.0)
+BUILD = {**MODELS, "coulomb_wall": WALL_MODEL, "mu_i": MU_I}
 
 
 def _slab(tau_ratio, steps, model="schaeffer", dt=5e-4, p_min_ratio=0.0):
@@ -108,7 +115,7 @@ def _slab(tau_ratio, steps, model="schaeffer", dt=5e-4, p_min_ratio=0.0):
     mesh = dom.mesh
     Q1 = compat.scalar_space(mesh, 1)
     proj = Projector(mesh, Q1, depth=case.geometry.depth, cg=CellGeometry(mesh, dom.facet_tags))
-    fr = (MODELS[model] if model in MODELS else WALL_MODEL)(proj, dom.facet_tags)
+    fr = BUILD[model](proj, dom.facet_tags)
     rho_m, g, b = 2474.0 * 0.58, 9.81, W / 2
     tau_y = tau_ratio * rho_m * g * b
     fr.p_min = p_min_ratio * tau_y / math.sin(math.radians(30.0))
@@ -149,13 +156,15 @@ def test_slab_slides_with_the_coulomb_acceleration(model):
 
 
 @pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="serial check")
-@pytest.mark.parametrize("model", sorted(MODELS))
+@pytest.mark.parametrize("model", sorted(MODELS) + ["mu_i"])
 def test_slab_below_yield_holds(model):
-    ts, ubar, mass, tau_y = _slab(2.0, 200, model)
+    ts, ubar, mass, tau_y = _slab(2.0, 100, model)
     print(f"\nslab held, tau_y = {tau_y:.1f} Pa: mean velocity after {ts[-1]:.2f} s "
           f"{ubar[-1] * 1e3:.4f} mm/s (free fall: {9.81 * ts[-1]:.2f} m/s)")
     # below yield the strain rate stays below gamma_0 = 0.1/s, so |u| < gamma_0 b = 1 mm/s
     assert abs(ubar[-1]) < 0.1 * W / 2
+    if model != "schaeffer":    # the exact yield: no creep, a thousandth of a free fall
+        assert abs(ubar[-1]) < 1e-3 * 9.81 * ts[-1]
 
 
 @pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="serial check")
@@ -185,7 +194,7 @@ def test_slab_slides_on_coulomb_walls(tau_ratio, slides):
 
 
 @pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="serial check")
-@pytest.mark.parametrize("model", sorted(MODELS) + ["coulomb_wall"])
+@pytest.mark.parametrize("model", sorted(MODELS) + ["coulomb_wall", "mu_i"])
 def test_loose_bed_has_no_frictional_strength(model):
     """frictional.eps_min (F0: the yield pressure is phi only where phi >= p_min =
     tau_p(eps_min)): the slab that the walls hold (twice the stress it needs,

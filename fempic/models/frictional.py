@@ -19,7 +19,9 @@ reaches sin(phi_f) times the normal stress.  Selected by ``frictional.model``:
   with strain rates below the regularisation rate gamma_0 (``frictional.gamma_0``);
 - ``"coulomb"``: the same stress in its rate-independent limit gamma_0 -> 0, solved exactly
   (:class:`CoulombPlastic`, eqs C1, C2: augmented-Lagrangian iterations): a region whose
-  stress stays below yield is rigid, without creep.
+  stress stays below yield is rigid, without creep;
+- ``"mu_i"``: the dense granular rheology mu(I) (fempic.models.rheology): the yield stress
+  mu_s phi of the same iterations plus the rate-dependent part as a viscosity.
 
 Both take ``frictional.eps_min`` (MFiX's EPS_F_MIN, OpenFOAM's alphaMinFriction): the bed
 has frictional strength only where it holds an enduring contact network,
@@ -66,13 +68,13 @@ from petsc4py import PETSc
 from fempic.fem import compat
 from fempic.registry import Coefficient, Model, declare
 
-__all__ = ["FRICTIONAL", "NoFrictionalStress", "SchaefferFriction", "CoulombPlastic",
-           "NO_SLIP_CHOICES"]
+__all__ = ["FRICTIONAL", "NoFrictionalStress", "SchaefferFriction", "PlasticALG2",
+           "CoulombPlastic", "NO_SLIP_CHOICES"]
 
 FRICTIONAL = declare("frictional", "frictional shear stress of the dense bed (a model "
                      "extension)", default="none",
                      context=("proj", "facet_tags", "tags", "interp", "stress",
-                              "petsc_options"))
+                              "petsc_options", "diameter", "rho_p"))
 
 #: frictional.no_slip -> the boundary names (fempic.fem.geometry.TAGS) that are rough
 NO_SLIP_CHOICES = {"obstacle": ("obstacle",), "walls": ("walls",),
@@ -87,13 +89,14 @@ class NoFrictionalStress(Model):
     Context (every frictional model): proj (fempic.fem.projection.Projector), facet_tags and
     tags (the mesh's facet markers and the name -> marker map), interp
     (fempic.fem.interpolation.Interpolator), stress (the particle-stress model, for
-    eps_min's p_min = tau_p(eps_min)), petsc_options ([solver.frictional])."""
+    eps_min's p_min = tau_p(eps_min)), petsc_options ([solver.frictional]), diameter and
+    rho_p (particles.diameter, particles.density: the rate-dependent rheology's d and rho_s)."""
 
     active = False
     iterations = 0
 
     def __init__(self, proj=None, facet_tags=None, tags=None, interp=None, stress=None,
-                 petsc_options=None):
+                 petsc_options=None, diameter=None, rho_p=None):
         pass
 
     def reset(self):
@@ -115,9 +118,6 @@ class _FrictionBase(Model):
     converged = True          # the last step's iterations met their tolerance
     residual = 0.0            # and their relative residual
     coefficients = (
-        Coefficient("angle_deg", 25.0, "degree", "angle of internal friction phi_f of the "
-                    "beads (Coulomb yield sin(phi_f) tau_p)", lo=0.0, hi=90.0, lo_open=True,
-                    hi_open=True),
         Coefficient("no_slip", "obstacle", kind="str", choices=tuple(NO_SLIP_CHOICES),
                     doc="rough boundaries (u = 0 for the frictional solve, or Coulomb wall "
                         "friction with coulomb's mu_wall): obstacle | walls | obstacle+walls | "
@@ -128,9 +128,8 @@ class _FrictionBase(Model):
                     "else 0; 0 = everywhere", lo=0.0, hi=1.0, hi_open=True))
 
     def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
-                 angle_deg=25.0, no_slip="obstacle", eps_min=0.0):
+                 mu_y=None, no_slip="obstacle", eps_min=0.0, diameter=None, rho_p=None):
         c = _FrictionBase.all_coefficients()
-        angle_deg = c["angle_deg"].check("frictional.angle_deg", angle_deg)
         no_slip = c["no_slip"].check("frictional.no_slip", no_slip)
         eps_min = c["eps_min"].check("frictional.eps_min", eps_min)
         p_min = 0.0
@@ -139,7 +138,9 @@ class _FrictionBase(Model):
                 raise ValueError("frictional.eps_min needs the particle-stress model (tau_p)")
             p_min = float(stress.tau(np.array([eps_min]))[0])
         self._p_min = fem.Constant(proj.mesh, PETSc.ScalarType(p_min))
-        self.sin_phi = math.sin(math.radians(angle_deg))
+        #: the yield ratio |tau| / phi (sin(phi_f) for the Coulomb models, mu_s for mu(I))
+        self.mu_y = float(mu_y)
+        self.diameter, self.rho_p = diameter, rho_p
         self.no_slip = no_slip
         self.proj, self.interp = proj, interp
         mesh = proj.mesh
@@ -239,6 +240,16 @@ class _FrictionBase(Model):
         return v + self.interp.value(self._delta, parcels.cell, lam)
 
 
+ANGLE = Coefficient("angle_deg", 25.0, "degree", "angle of internal friction phi_f of the beads "
+                    "(Coulomb yield sin(phi_f) tau_p)", lo=0.0, hi=90.0, lo_open=True,
+                    hi_open=True)
+
+
+def _sin_angle(angle_deg) -> float:
+    """sin(phi_f) of frictional.angle_deg, checked."""
+    return math.sin(math.radians(ANGLE.check("frictional.angle_deg", angle_deg)))
+
+
 @FRICTIONAL.register("schaeffer")
 class SchaefferFriction(_FrictionBase):
     r"""Schaeffer's frictional viscosity (S1), integrated implicitly over a step (S2).
@@ -249,14 +260,15 @@ class SchaefferFriction(_FrictionBase):
     (1/s), no_slip (one of NO_SLIP_CHOICES).
     """
 
-    coefficients = (Coefficient("gamma_0", 0.1, "1/s", "regularisation strain rate: below "
+    coefficients = (ANGLE, Coefficient("gamma_0", 0.1, "1/s", "regularisation strain rate: below "
                                 "yield the bed creeps at strain rates < gamma_0", lo=0.0,
                                 lo_open=True),)
 
     def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
-                 angle_deg=25.0, no_slip="obstacle", eps_min=0.0, gamma_0=0.1):
-        super().__init__(proj, facet_tags, tags, interp, stress, petsc_options, angle_deg,
-                         no_slip, eps_min)
+                 angle_deg=25.0, no_slip="obstacle", eps_min=0.0, gamma_0=0.1,
+                 diameter=None, rho_p=None):
+        super().__init__(proj, facet_tags, tags, interp, stress, petsc_options,
+                         _sin_angle(angle_deg), no_slip, eps_min)
         self.gamma_0 = self.all_coefficients()["gamma_0"].check("frictional.gamma_0", gamma_0)
         self.u_prev = fem.Function(self.V)             # lagged velocity for mu_f
         u, w = ufl.TrialFunction(self.V), ufl.TestFunction(self.V)
@@ -276,7 +288,7 @@ class SchaefferFriction(_FrictionBase):
         """mu_f of (S1) as a UFL expression of the velocity u and the pressure self.p."""
         Dd = ufl.dev(ufl.sym(ufl.grad(u)))
         four_I2 = 2.0 * ufl.inner(Dd, Dd)
-        return self.sin_phi * self._yield_pressure() / ufl.sqrt(four_I2 + self.gamma_0 ** 2)
+        return self.mu_y * self._yield_pressure() / ufl.sqrt(four_I2 + self.gamma_0 ** 2)
 
     def solve(self, rho_w, j_w, p, dt):
         """u of (S2) from nodal rho_w (P1 Function, kg/m^3), j_w (vector P1 Function, kg/(m^2
@@ -289,20 +301,24 @@ class SchaefferFriction(_FrictionBase):
         return self.u, jw / rho_f[:, None]
 
 
-@FRICTIONAL.register("coulomb")
-class CoulombPlastic(_FrictionBase):
-    r"""Rate-independent Coulomb plasticity: the exact yield of (S1) with gamma_0 -> 0, solved
-    by the augmented Lagrangian method (Glowinski's ALG2, as for Bingham fluids).
+class PlasticALG2(_FrictionBase):
+    r"""A yield stress with an optional viscosity (a Bingham material whose yield stress is
+    the bed's pressure times a friction coefficient) in the step (S2), solved exactly by the
+    augmented Lagrangian method (Glowinski's ALG2, as for Bingham fluids).  The base of the
+    rate-independent Coulomb model (eta = 0) and of the mu(I) rheology
+    (fempic.models.rheology: eta from the inertial number); not a model of its own.
 
     The step (S2) is the minimiser of the convex functional
 
-        J(u) = sum_i (rho_w,i m_i / 2 dt) |u_i - u_hat_i|^2 + int tau_y |dev D(u)| dx,
-        tau_y = sin(phi_f) phi,  |A| = sqrt(2 A:A)                                    (C1)
+        J(u) = sum_i (rho_w,i m_i / 2 dt) |u_i - u_hat_i|^2 + int tau_y |dev D(u)| dx
+               + int (eta / 2) |dev D(u)|^2 dx,
+        tau_y = mu_y phi,  |A| = sqrt(2 A:A)                                          (C1)
 
-    (the plastic dissipation of a Coulomb material at yield stress tau_y; |dev D| is the shear
-    rate of a simple shear).  With gamma ~ dev D(u) per cell (DG0), its multiplier lambda and
-    r > 0, each iteration does
-        u:      (rho_w m / dt) u + 2 r int dev D(u) : D(w) = (rho_w m / dt) u_hat
+    (the plastic dissipation of a Coulomb material at yield stress tau_y, mu_y its friction
+    coefficient, plus a viscous one, eta >= 0 per cell and fixed over the step; |dev D| is the
+    shear rate of a simple shear, where the stress is tau_y + eta |dev D|).  With gamma ~ dev
+    D(u) per cell (DG0), its multiplier lambda and r > 0, each iteration does
+        u:      (rho_w m / dt) u + 2 int (r + eta) dev D(u) : D(w) = (rho_w m / dt) u_hat
                                                         + 2 int (r gamma - lambda) : D(w)
         gamma:  xi = dev D(u) + lambda / r,  gamma = max(0, 1 - tau_y / (r |xi|)) xi
         lambda: lambda += r (dev D(u) - gamma)                                         (C2)
@@ -341,10 +357,10 @@ class CoulombPlastic(_FrictionBase):
                     lo_open=True))
 
     def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
-                 angle_deg=25.0, no_slip="obstacle", eps_min=0.0, max_it=30, tol=1e-3,
-                 mu_wall=None):
-        super().__init__(proj, facet_tags, tags, interp, stress, petsc_options, angle_deg,
-                         no_slip, eps_min)
+                 mu_y=None, no_slip="obstacle", eps_min=0.0, max_it=30, tol=1e-3,
+                 mu_wall=None, diameter=None, rho_p=None):
+        super().__init__(proj, facet_tags, tags, interp, stress, petsc_options, mu_y,
+                         no_slip, eps_min, diameter, rho_p)
         c = self.all_coefficients()
         self.max_it = c["max_it"].check("frictional.max_it", max_it)
         self.tol = c["tol"].check("frictional.tol", tol)
@@ -355,11 +371,12 @@ class CoulombPlastic(_FrictionBase):
         S0 = compat.scalar_space(mesh, 0, "DG")
         self.gamma, self.lam = fem.Function(T0), fem.Function(T0)
         self._tau = fem.Function(S0)
-        self._e_tau = compat.expression(self.sin_phi * self._yield_pressure(), S0)
+        self._e_tau = compat.expression(self.mu_y * self._yield_pressure(), S0)
+        self.eta = fem.Function(S0)                    # the viscosity of (C1), Pa s
         self._r = fem.Constant(mesh, PETSc.ScalarType(1.0))
         u, w = ufl.TrialFunction(self.V), ufl.TestFunction(self.V)
         Dw = ufl.sym(ufl.grad(w))
-        self._a = compat.form(2.0 * self._r * ufl.inner(ufl.dev(ufl.sym(ufl.grad(u))), Dw)
+        self._a = compat.form(2.0 * (self._r + self.eta) * ufl.inner(ufl.dev(ufl.sym(ufl.grad(u))), Dw)
                               * self._dx)
         self._n_own = mesh.topology.index_map(mesh.topology.dim).size_local
         self.h = (proj.total_m / mesh.comm.allreduce(self._n_own)) ** (1.0 / gd)
@@ -442,15 +459,20 @@ class CoulombPlastic(_FrictionBase):
             self._sb[:] = 0.0
             self._mub[:] = 0.0
 
+    def _update_viscosity(self):
+        """Set eta of (C1) for this step (here: none; self._tau holds tau_y per cell and
+        self.u the last step's velocity)."""
+
     def solve(self, rho_w, j_w, p, dt):
         """u of (C1) from nodal rho_w, j_w and the frictional pressure p; returns (u, u_hat)."""
         rho_f, jw = self._inputs(rho_w, j_w, p)
         comm = self.mesh.comm
         r = comm.allreduce(float(np.max(rho_f, initial=0.0)), op=MPI.MAX) * self.h ** 2 / dt
         self._r.value = r
-        self._operator(self._a, rho_f, dt)
         self._tau.interpolate(self._e_tau)
         tau = self._tau.x.array
+        self._update_viscosity()
+        self._operator(self._a, rho_f, dt)
         gd = self.gdim
         base = jw * (self._m / dt)[:, None]
         b = compat.petsc_vector(self.rhs)
@@ -494,6 +516,22 @@ class CoulombPlastic(_FrictionBase):
         self.converged = bool(done)
         self.residual = math.sqrt(max(res2, change2) / max(D2, 1e-300))
         return self.u, jw / rho_f[:, None]
+
+
+@FRICTIONAL.register("coulomb")
+class CoulombPlastic(PlasticALG2):
+    r"""Rate-independent Coulomb plasticity: the exact yield of (S1) with gamma_0 -> 0, i.e.
+    (C1)-(C3) with mu_y = sin(phi_f) and eta = 0: a region whose stress stays below sin(phi_f)
+    phi is rigid."""
+
+    coefficients = (ANGLE,)
+
+    def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
+                 angle_deg=25.0, no_slip="obstacle", eps_min=0.0, max_it=30, tol=1e-3,
+                 mu_wall=None, diameter=None, rho_p=None):
+        super().__init__(proj, facet_tags, tags, interp, stress, petsc_options,
+                         _sin_angle(angle_deg), no_slip, eps_min, max_it, tol, mu_wall,
+                         diameter, rho_p)
 
 
 # ----------------------------------------------------------------------------------------------
