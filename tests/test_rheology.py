@@ -158,3 +158,33 @@ def test_a_layer_steeper_than_the_dynamic_angle_accelerates():
     print(f"\ninclined plane, 35 deg: mean acceleration {a_early:.3f} then {a_late:.3f} m/s^2 "
           f"(bounds {a_lo:.3f}, {a_hi:.3f})")
     assert a_lo < a_late < a_hi and a_lo < a_early < a_hi
+
+
+@pytest.mark.mpi
+def test_two_ranks_with_the_rough_obstacle_on_one_of_them(tmp_path):
+    """The DEM channel's plate lies in one rank's part of the mesh: the wall-friction terms of
+    the rough boundary (C3) are assembled on that rank alone, yet the matrix assembly is
+    collective (a rank without a node of it must take part, or both wait forever).  Reference:
+    the run finishes (timeout 300 s for ~10 s of work) and closes its mass ledger on both
+    ranks (lost = 0: a conservation law), with the frictional solve in every step."""
+    import json
+    import os
+    import shutil
+    import subprocess
+    from pathlib import Path
+    mpirun = shutil.which("mpirun")
+    if mpirun is None:
+        pytest.skip("mpirun not found")
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "run"
+    cmd = [mpirun, "--allow-run-as-root", "--oversubscribe", "-n", "2",
+           str(root / ".venv" / "bin" / "python"), "-m", "fempic", "run",
+           "demos/cases/dem_plate.toml", "--set", "time.end=0.002", "--set",
+           "time.sample_window=0.001", "--set", "frictional.model=mu_i", "--set",
+           "frictional.mu_wall=0.3", "--set", "packing.eps_sub=0.8", "--out", str(out)]
+    res = subprocess.run(cmd, cwd=root, env=dict(os.environ), capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["ranks"] == 2 and s["mass_balance"]["parcels"]["lost"] == 0
+    assert s["solver"]["frictional"]["steps"] == 4

@@ -419,7 +419,7 @@ class PlasticALG2(_FrictionBase):
 
     def _boundary_operator(self, A):
         """Add M_b (r_b P_b + kappa n_b n_b^T) to the blocks of the wall nodes (C3)."""
-        if self.mu_wall is None or not len(self._wb):
+        if self.mu_wall is None:
             return
         gd, rb = self.gdim, float(self._r.value) / self.h
         nn = self._nb[:, :, None] * self._nb[:, None, :]
@@ -427,7 +427,7 @@ class PlasticALG2(_FrictionBase):
         for b, blk in zip(self._wb, blocks):    # a loop over boundary nodes, not parcels
             A.setValuesBlockedLocal([int(b)], [int(b)], blk.ravel(),
                                     addv=PETSc.InsertMode.ADD_VALUES)
-        A.assemble()
+        A.assemble()        # collective: also on a rank without a node of the rough boundary
 
     def _wall_yield(self):
         """mu_wall phi_b at the wall nodes (phi of this step, in V's node order)."""
