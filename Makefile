@@ -31,6 +31,11 @@ system:
 	  $(SUDO) apt-get update && \
 	  DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y $(DEB_PACKAGES); \
 	fi
+	@# pytest-xdist (Debian's) runs the test files two at a time; without it they run one by one
+	@$(SYS_PYTHON) -c "import xdist" >/dev/null 2>&1 || \
+	  DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y python3-pytest-xdist \
+	    >/dev/null 2>&1 || \
+	  echo "make: python3-pytest-xdist could not be installed: the tests run serially"
 
 ## venv: .venv over the system site-packages, with fempic installed editable (stamp-guarded)
 venv: system
@@ -50,8 +55,16 @@ venv: system
 
 setup: venv
 
+# the test files two at a time (a file's tests stay in one process: its fixtures are made once)
+TEST_JOBS ?= 2
+
 test: setup
-	$(PY) -m pytest -q tests
+	@if [ "$(TEST_JOBS)" -gt 1 ] && $(PY) -c "import xdist" >/dev/null 2>&1; then \
+	  echo "$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile tests"; \
+	  $(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile tests; \
+	else \
+	  echo "$(PY) -m pytest -q tests"; $(PY) -m pytest -q tests; \
+	fi
 
 demo: setup
 	$(PY) demos/cylinder.py

@@ -33,12 +33,17 @@ def _demo(name, *args, mpi=0, timeout=600):
     return r.stdout
 
 
-def _check_run(run_dir):
-    """Outputs exist; the mass ledger closes; the discharge meter agrees with the ledger."""
+PLOTS = ("profiles.png", "field.png", "eps_p.png", "m_dot.png")
+
+
+def _check_run(run_dir, study=False):
+    """Outputs exist; the mass ledger closes; the discharge meter agrees with the ledger.
+    A study's run (``study``) writes no plots (docs/outputs.md) but its study_run.json."""
     run_dir = Path(run_dir)
-    for f in ("summary.json", "profiles.csv", "profiles.png", "field.png", "eps_p.png",
-              "m_dot.png"):
+    for f in ("summary.json", "profiles.csv", *(("study_run.json",) if study else PLOTS)):
         assert (run_dir / f).is_file(), f"{run_dir / f} missing"
+    if study:
+        assert not any((run_dir / f).exists() for f in PLOTS), run_dir
     s = json.loads((run_dir / "summary.json").read_text())
     mb = s["mass_balance"]
     assert mb["lost"] == 0 and mb["parcels"]["lost"] == 0
@@ -102,7 +107,7 @@ def test_same_flux_demo(tmp_path):
     assert case["eps_cp"] == 0.62 and case["p_s"] == 5.0 and case["runs"] == 1
     assert case["rel_m_dot"] == pytest.approx(case["m_dot"] / res["m_target"] - 1, rel=1e-12)
     for d in ("standard", "standard_seed2", "eps_cp=0.62/p_s=5"):
-        _check_run(tmp_path / "sf" / d)
+        _check_run(tmp_path / "sf" / d, study=True)
     assert "Table 4" in out
 
 
@@ -127,6 +132,29 @@ def test_diagnose_demo(tmp_path):
     assert sorted(c["name"] for c in rep["candidates"]) == ["p_s", "piv_scale"]
     assert rep["cause"] in ("none", "p_s", "piv_scale")
     assert f"cause named: {rep['cause']}" in text
-    _check_run(out / "truth")
+    _check_run(out / "truth", study=True)
     for d in ("base", "base_seed2", "p_s=30"):
-        _check_run(out / "runs" / d)
+        _check_run(out / "runs" / d, study=True)
+
+
+DEM_DATA = Path(os.environ.get("FEMPIC_DEM_DATA", "") or ROOT.parent / "shared" / "data" /
+                "dem_plate")
+
+
+@pytest.mark.skipif(not (DEM_DATA / "dem_plate.csv").is_file(),
+                    reason="the DEM data (../shared/data/dem_plate) is not beside the repository")
+def test_dem_plate_demo(tmp_path):
+    """Both models on the DEM's channel, tiny (40 steps on its own 4 mm cells): each run's
+    ledger and meter (as above), and the comparison's files with a row per model; the DEM's own
+    figures read from its results (m_dot 208.4 kg/(m^2 s), k 1.77: its README)."""
+    out = tmp_path / "dem"
+    _demo("dem_plate", "--end", "0.02", "--set", "time.sample_window=0.02", "--set",
+          "mesh.size=0.004", "--out", out)
+    for model in ("paper", "mu_i"):
+        _check_run(out / model)
+    rep = json.loads((out / "dem_plate.json").read_text())
+    assert rep["dem"]["m_dot"] == pytest.approx(208.4, abs=0.05)
+    assert rep["dem"]["k"] == pytest.approx(1.77, abs=0.005)
+    assert set(rep["models"]) == {"paper", "mu_i"}
+    assert (out / "dem_plate.png").stat().st_size > 0
+    assert len((out / "dem_plate.csv").read_text().splitlines()) == 3

@@ -34,12 +34,13 @@ __all__ = ["CaseError", "Case", "ModelSection", "Geometry", "Obstacle", "Mesh", 
            "check_geometry", "obstacle_half_extent", "shipped_case", "SHIPPED_CASES"]
 
 #: the case files shipped with fempic (also at demos/cases/)
-SHIPPED_CASES = ("cylinder", "cylinder_small")
+SHIPPED_CASES = ("cylinder", "cylinder_small", "dem_plate")
 
 
 def shipped_case(name: str) -> Path:
-    """The path of a shipped case file, ``"cylinder"`` (the paper's case 1) or
-    ``"cylinder_small"`` (the reduced case), inside the installed package."""
+    """The path of a shipped case file inside the installed package: ``"cylinder"`` (the
+    paper's case 1), ``"cylinder_small"`` (the reduced case) or ``"dem_plate"`` (the channel
+    of the independent DEM data)."""
     if name not in SHIPPED_CASES:
         raise CaseError(f"shipped case {name!r}: allowed {', '.join(SHIPPED_CASES)}")
     return Path(str(resources.files("fempic") / "data" / "cases" / f"{name}.toml"))

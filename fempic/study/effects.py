@@ -14,6 +14,9 @@ physics       a term of the solver, with its parameter (0: off, and switched off
                   internal friction angle PHI_F in degrees (frictional.model = coulomb,
                   eqs C1-C2 in fempic.models.frictional; with packing.eps_sub = 0.8 as it is meant to
                   run, and the obstacle rough);
+              ``granular_rheology=MU_S``  the dense granular rheology mu(I) with static
+                  friction coefficient MU_S (frictional.model = mu_i, fempic.models.rheology;
+                  mu_2 and I_0 the glass beads', packing.eps_sub = 0.8, the obstacle rough);
               ``obstacle_friction=MU_WALL``  the same Coulomb bed (PHI_F 25 deg) sliding on the
                   obstacle with Coulomb wall friction mu_wall phi instead of resting on it
                   (frictional.mu_wall, eq. C3): the paper's "particles slip along the wall"
@@ -114,6 +117,10 @@ EFFECTS: dict[str, Effect] = {e.name: e for e in (
        switch_on=(("frictional.model", "coulomb"), ("packing.eps_sub", 0.8)),
        switch_off=(("frictional.model", "none"),),
        doc="internal friction angle phi_f of the Coulomb bed, deg (eqs C1, C2)"),
+    _e("granular_rheology", "physics", "frictional.mu_s", 0.0, 0.6, 0.38, off=0.0,
+       switch_on=(("frictional.model", "mu_i"), ("packing.eps_sub", 0.8)),
+       switch_off=(("frictional.model", "none"),),
+       doc="static friction coefficient mu_s of the mu(I) rheology (eqs R1, R2)"),
     _e("obstacle_friction", "physics", "frictional.mu_wall", 0.01, 1.0, 0.35, off=None,
        switch_on=(("frictional.model", "coulomb"), ("packing.eps_sub", 0.8)),
        doc="Coulomb wall friction mu_wall of the bed on the obstacle (eq. C3)"),
