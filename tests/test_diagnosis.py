@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fempic.study import diagnosis
+from fempic.study import diagnosis, fit
 
 from fempic.case import CaseError, apply_overrides, load_case
 from fempic.observe.measured import MeasuredData
@@ -123,15 +123,15 @@ def test_linear_fit_recovers_the_step_of_a_linear_response():
     round-off, and chi^2 there is 0.  The second line is held out, m_dot is in the fit."""
     v0 = -0.2 * np.ones(20)
     d = -0.05 * np.linspace(0.5, 1.5, 20)
-    m0, m1 = diagnosis.Model(v0, 100.0), diagnosis.Model(v0 + d, 90.0)
+    m0, m1 = fit.Model(v0, 100.0), fit.Model(v0 + d, 90.0)
     a = 0.37
-    pts = diagnosis.Points(_points(v0 + a * d, 0.002, m_dot=100.0 - 10.0 * a))
+    pts = fit.Points(_points(v0 + a * d, 0.002, m_dot=100.0 - 10.0 * a))
     assert pts.held_ys == [0.05] and pts.m_fit and pts.fit.sum() == 10
     for s_level in (0.0, 0.02):
-        metric = diagnosis.Metric(pts, 0.0, 0.0, s_level)
-        a_fit, _ = diagnosis._linear_fit(m0, m1, metric)
+        metric = fit.Metric(pts, 0.0, 0.0, s_level)
+        a_fit, _ = fit.linear_fit(m0, m1, metric)
         assert a_fit == pytest.approx(a, rel=1e-12)
-        model = diagnosis.Model(v0 + a_fit * d, 100.0 - 10.0 * a_fit)
+        model = fit.Model(v0 + a_fit * d, 100.0 - 10.0 * a_fit)
         assert metric.chi2(model) == pytest.approx(0.0, abs=1e-18)
 
 
@@ -141,40 +141,68 @@ def test_chi2_counts_the_flux_level_as_one_correlated_mode():
     at each of the 10 fit points and m_dot with independent errors (chi^2 ~ 9), but only a
     1 % / 2 % = 0.5 sigma shift of the level (chi^2 < 0.25) when the level is known to 2 %."""
     v = -0.2 * np.linspace(0.8, 1.2, 20)
-    pts = diagnosis.Points(_points(v, 0.002, m_dot=100.0, m_err=1.0))
-    off = diagnosis.Model(1.01 * v, 101.0)
+    pts = fit.Points(_points(v, 0.002, m_dot=100.0, m_err=1.0))
+    off = fit.Model(1.01 * v, 101.0)
     for s_level in (0.0, 0.02):
-        metric = diagnosis.Metric(pts, 0.005, 0.0, s_level)
+        metric = fit.Metric(pts, 0.005, 0.0, s_level)
         r = metric.vec(off)
         C = np.diag(metric.d) + np.outer(metric.g, metric.g)
         assert metric.chi2(off) == pytest.approx(r @ np.linalg.solve(C, r), rel=1e-10)
-    free = diagnosis.Metric(pts, 0.0, 0.0, 0.0).chi2(off)
+    free = fit.Metric(pts, 0.0, 0.0, 0.0).chi2(off)
     by_hand = np.sum((0.01 * v[pts.fit] / 0.002) ** 2) + (1.0 / 1.0) ** 2
     assert free == pytest.approx(by_hand, rel=1e-12)
     # with the level known to 2 %, the same 1 % shift costs little: the pure level mode r = 0.01 g
     # / 0.02 has chi^2 = 0.25 * g'C^-1 g = 0.25 * G / (1 + G), G = g'D^-1 g, which is < 0.25
-    lev = diagnosis.Metric(pts, 0.0, 0.0, 0.02).chi2(off)
+    lev = fit.Metric(pts, 0.0, 0.0, 0.02).chi2(off)
     assert lev < 0.25 and lev < free / 30
 
 
+def test_free_directions_are_fitted_in_closed_form():
+    """Metric.with_free on a known response: a model that misses the data by exactly
+    1.5 J1 - 0.7 J2 (J1, J2 two free directions; m_dot included) has chi^2 0 to round-off and
+    shift (-1.5, 0.7); with J1 alone free, chi^2 is the dense C^-1 least-squares residual of
+    r on J1 (an independent solve), and `dot` is the metric projected off J1 (J1 has no norm)."""
+    rng = np.random.default_rng(0)
+    v = -0.2 * np.linspace(0.8, 1.2, 20)
+    pts = fit.Points(_points(v, 0.002, m_dot=100.0, m_err=1.0))
+    metric = fit.Metric(pts, 0.005, 0.0, 0.02)
+    n = int(pts.fit.sum())
+    j1, j2 = rng.normal(size=n + 1) * 0.01, rng.normal(size=n + 1) * 0.01
+    r = 1.5 * j1 - 0.7 * j2
+    model = fit.Model(pts.v.copy(), pts.m_dot + r[-1])
+    model.v[pts.fit] += r[:-1]
+    both = metric.with_free([j1, j2])
+    assert both.chi2(model) == pytest.approx(0.0, abs=1e-9 * metric.chi2(model))
+    assert both.shift(model) == pytest.approx([-1.5, 0.7], rel=1e-9)
+    one = metric.with_free([j1])
+    C = np.diag(metric.d) + np.outer(metric.g, metric.g)
+    Ci = np.linalg.inv(C)
+    b = (j1 @ Ci @ r) / (j1 @ Ci @ j1)
+    res = r - b * j1
+    assert one.chi2(model) == pytest.approx(res @ Ci @ res, rel=1e-9)
+    assert one.dot(j1, j1) == pytest.approx(0.0, abs=1e-9 * metric.dot(j1, j1))
+
+
 def test_points_hold_out_and_its_errors():
-    pts = diagnosis.Points(_points(-0.2 * np.ones(20), 0.002), hold_out=[0.045])
+    pts = fit.Points(_points(-0.2 * np.ones(20), 0.002), hold_out=[0.045])
     assert pts.held_ys == [0.045] and not pts.fit[:10].any() and pts.fit[10:].all()
     v = -0.2 * np.ones(20)
     v[3] = np.nan                                   # a missing PIV vector is left out
-    assert diagnosis.Points(_points(v, 0.002)).v.size == 19
+    assert fit.Points(_points(v, 0.002)).v.size == 19
     with pytest.raises(ValueError, match="every line held out"):
-        diagnosis.Points(_points(-0.2 * np.ones(20), 0.002), hold_out=[0.045, 0.05])
+        fit.Points(_points(-0.2 * np.ones(20), 0.002), hold_out=[0.045, 0.05])
     with pytest.raises(ValueError, match="no measured line"):
-        diagnosis.Points(_points(-0.2 * np.ones(20), 0.002), hold_out=[0.07])
+        fit.Points(_points(-0.2 * np.ones(20), 0.002), hold_out=[0.07])
 
 
 # ---------------------------------------------------------------- hidden effects, end to end
 # Synthetic data with one hidden effect each (or none), made with another particle seed than
 # the diagnosis' own runs (7 against the case's 1: the data's run-to-run noise is not the
 # model's), 2 % camera noise; the diagnosis is not told which effect, nor its kind, and tries
-# every candidate that applies (11).  Tiny case: 0.1 s, last 0.05 s, 4 mm cells (~14 s a run);
-# all four diagnoses share one runs directory, so the base, re-seed and probe runs are made once.
+# every candidate that applies (12).  Tiny case: 0.1 s, last 0.05 s, 4 mm cells (~14 s a run);
+# all diagnoses share one runs directory, so the base, re-seed and probe runs are made once.
+# Two effects hidden together: the p_s = 10 run seen through a camera with piv_scale = 0.9
+# (another noise draw).
 
 TINY_DIAG = ["time.end=0.1", "time.sample_window=0.05", "mesh.size=0.004"]
 HIDDEN = {"none": {}, "p_s=10": {"p_s": 10.0},
@@ -198,6 +226,11 @@ def hidden(tmp_path_factory):
         cols, meta = diagnosis.camera_sample(rows, r["m_dot"], 0.02, np.random.default_rng(5),
                                              camera=split_effects(eff)[1])
         data[name] = MeasuredData(meta=meta, columns=cols)
+        if name == "p_s=10":
+            cols, meta = diagnosis.camera_sample(rows, r["m_dot"], 0.02,
+                                                 np.random.default_rng(6),
+                                                 camera={"piv_scale": 0.9})
+            data["p_s=10+piv_scale=0.9"] = MeasuredData(meta=meta, columns=cols)
     return case, data, out
 
 
@@ -209,8 +242,8 @@ def _diagnose(hidden, name):
 
 def test_no_hidden_effect_gives_no_cause(hidden):
     """The false-positive control: data from the case as given (another seed, noise): no
-    candidate may beat the case by more than chance allows over 11 candidates (chi^2 gain below
-    chi2.isf(0.01 / 11, 1) = 11.0), so the cause is "none" and Delta stays at the noise (~2 %)."""
+    candidate may beat the case by more than chance allows over 12 candidates (chi^2 gain below
+    chi2.isf(0.01 / 12, 1) = 11.2), so the cause is "none" and Delta stays at the noise (~2 %)."""
     rep = _diagnose(hidden, "none")
     print("\n", {c["name"]: round(c["chi2"], 1) for c in rep["candidates"]}, rep["base"]["chi2"])
     assert rep["cause"] == "none", rep["candidates"][0]
@@ -259,6 +292,35 @@ def test_measurement_effect_is_found_without_a_run(hidden):
     assert rep["gain"]["held_out_delta_after"] < 0.04
 
 
+def test_two_hidden_effects_are_named_one_after_the_other(hidden):
+    """p_s = 10 (a parameter) and piv_scale = 0.9 (a measurement effect) hidden together; the
+    diagnosis with max_causes = 3 sets each cause it names and diagnoses again, the causes
+    already set free along their responses: it names both (in either order), each within 3
+    stderr of its truth (or the single-effect tests' tolerances: 30 % for p_s, 2 % for
+    piv_scale), then stops at "none"; with both set the held-out Delta is at the data's noise
+    (2 % camera noise and ~1 % seed noise: below 4 %), while the first cause alone leaves more
+    than that.  Candidates: the ones that move the flux level as these two do (p_s, eps_cp,
+    beta, r_t, side_wall_friction; a greedy one-cause-at-a-time search named beta as a second
+    cause of these data) and the camera's three; the other four only cost runs here."""
+    case, data, out = hidden
+    names = ["p_s", "eps_cp", "beta", "r_t", "side_wall_friction", "piv_scale", "piv_offset",
+             "piv_window"]
+    rep = diagnosis.diagnose_causes(case, data["p_s=10+piv_scale=0.9"], out / "two",
+                                    max_causes=3, names=names, refine=2, max_runs=2,
+                                    runs_dir=out / "runs", log=lambda s: None)
+    named = {c["name"]: c for c in rep["causes"]}
+    print("\n", [(c["name"], c["value"], c["stderr"], c["gain"]) for c in rep["causes"]],
+          rep["gain_all"])
+    assert set(named) == {"p_s", "piv_scale"} and rep["stopped"] == "none", rep["causes"]
+    assert rep["cause"] == rep["causes"][0]["name"]
+    for name, truth, tol in (("p_s", 10.0, 3.0), ("piv_scale", 0.9, 0.018)):
+        c = named[name]
+        assert abs(c["value"] - truth) < max(3 * c["stderr"], tol), c
+    assert rep["gain_all"]["held_out_delta_after"] < 0.04
+    assert rep["causes"][0]["gain"]["held_out_delta_after"] > 0.04
+    assert "Causes, one after the other" in diagnosis.report_md(rep, "case.toml")
+
+
 def test_diagnose_command_writes_the_interface_files(hidden, tmp_path):
     """`fempic diagnose` end to end (the runs shared with the tests above through --runs):
     diagnosis.json with the keys of interfaces.md, diagnosis.md, the two plots; exit 0."""
@@ -280,10 +342,13 @@ def test_diagnose_command_writes_the_interface_files(hidden, tmp_path):
     assert [c["rank"] for c in rep["candidates"]] == list(range(1, len(rep["candidates"]) + 1))
     assert {c["kind"] for c in rep["candidates"]} == {"parameter", "physics", "measurement"}
     assert "Cause: piv_scale" in (d / "diagnosis.md").read_text()
+    assert [c["name"] for c in rep["causes"]] == ["piv_scale"] and rep["stopped"] == "max_causes"
     assert (d / "diagnosis.png").stat().st_size > 0 and (d / "candidates.png").stat().st_size > 0
     # a candidate name that is not an effect is refused with the allowed ones (exit 2)
     assert main(["diagnose", "demos/cases/cylinder_small.toml", *sets, "--measured", str(csv),
                  "--candidates", "p_s,wall_typo", "--out", str(tmp_path / "bad")]) == 2
+    assert main(["diagnose", "demos/cases/cylinder_small.toml", *sets, "--measured", str(csv),
+                 "--max-causes", "0", "--out", str(tmp_path / "bad")]) == 2
 
 
 def test_a_candidate_whose_runs_fail_is_dropped_and_reported(hidden, tmp_path):

@@ -189,9 +189,10 @@ def plot_diagnosis(pts, base, after, rep, path=None):
                     label=f"measured, y = {y * MM:.1f} mm" + (" (held out)" if held else ""))
         ax.plot(x, base.v[sel][o], "--", color=c, lw=1.2)
         ax.plot(x, after.v[sel][o], "-", color=c, lw=1.8)
-    g = rep["gain"]
+    g = rep.get("gain_all", rep["gain"])        # every cause set (diagnose_causes)
+    names = " + ".join(c["name"] for c in rep.get("causes", ())) or rep["cause"]
     ax.plot([], [], "k--", lw=1.2, label=f"case as given (Delta {g['delta_before']:.3f})")
-    ax.plot([], [], "k-", lw=1.8, label=f"cause fitted: {rep['cause']} "
+    ax.plot([], [], "k-", lw=1.8, label=f"cause fitted: {names} "
             f"(Delta {g['delta_after']:.3f})")
     ax.set(xlabel="x (mm)", ylabel=V_LABEL, title="Diagnosis: measured vs simulated profiles")
     ax.grid(alpha=0.3)

@@ -41,10 +41,13 @@ The diagnosis, step by step (``diagnose``):
 7. The gain: Delta (eq. 13) of the base and of the cause's fitted model against all measured
    points, and against the held-out points only (held_out_delta_*), in diagnosis.json;
    diagnosis.md says it in words; diagnosis.png shows the profiles, candidates.png the scores.
+8. Several causes (``diagnose_causes``, `--max-causes N`): the cause is set at its fitted value
+   and the diagnosis runs again, the causes already set free along their measured responses
+   (nuisance directions of the metric: a new cause must explain what moving them cannot, and
+   they move to where the new cause leaves them), until the cause is "none" or N are set.
 """
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -54,11 +57,15 @@ from mpi4py import MPI
 from fempic.observe import observables as obs
 from fempic.case import CaseError, apply_overrides
 from fempic.errors import RunFailed
-from fempic.study.effects import (EFFECTS, apply_effects, camera_sample, camera_view, case_value,
+from fempic.study.effects import (EFFECTS, apply_effects, camera_sample, case_value,
                                   split_effects)
+from fempic.study.fit import (Metric, Model, Points, delta_of, interp_model, linear_fit,
+                              minimise_1d, nearest_line, profile_rows, profiles_of, response,
+                              sample, stderr_of)
 from fempic.observe.measured import write_measured
 
-__all__ = ["apply_effects", "camera_sample", "compare", "diagnose", "profile_rows", "report_md",
+__all__ = ["apply_effects", "camera_sample", "compare", "diagnose", "diagnose_causes",
+           "profile_rows", "report_md",
            "synthesize_cmd", "compare_cmd", "diagnose_cmd"]
 
 def compare(rows, mass_flux, measured):
@@ -70,7 +77,7 @@ def compare(rows, mass_flux, measured):
     lines, sim_all, ref_all = [], [], []
     ys = sorted({r["y"] for r in rows})
     for y, cols in measured.lines():
-        xs, vs = obs.select_line(rows, _nearest_line(ys, y))
+        xs, vs = obs.select_line(rows, nearest_line(ys, y))
         ok = np.isfinite(vs)
         v_sim = np.interp(cols["x"], xs[ok], vs[ok], left=np.nan, right=np.nan)
         d = obs.delta(v_sim, cols["vy"])
@@ -84,27 +91,9 @@ def compare(rows, mass_flux, measured):
                 mass_flux_sim=mass_flux, mass_flux_measured=m_meas, mass_flux_rel_dev=m_dev)
 
 
-def _nearest_line(ys, y):
-    """The simulated line (of heights ys) a measured line at y is compared with: the nearest,
-    which must lie within 1 um."""
-    y_sim = min(ys, key=lambda v: abs(v - y))
-    if abs(y_sim - y) > 1e-6:
-        raise ValueError(f"measured line y = {y} m has no simulated line (lines: {sorted(ys)})")
-    return y_sim
-
-
 def _run(case, out=None):
     from fempic.run import run_case
     return run_case(case, out, comm=MPI.COMM_WORLD, overwrite=True)
-
-
-def profile_rows(out):
-    """A run directory's profiles.csv as rows {y, x, vy, vx} (what camera_sample samples)."""
-    from fempic.observe.measured import read_measured
-    data = read_measured(out / "profiles.csv")
-    c = data.columns
-    return [dict(y=float(c["y"][i]), x=float(c["x"][i]), vy=float(c["vy"][i]),
-                 vx=float(c["vx"][i])) for i in range(c["y"].size)]
 
 
 def synthesize_cmd(args):
@@ -147,177 +136,6 @@ CAUSE_P = 0.01                  # a cause must beat chance at this level over al
 CONFOUND_CHI2 = 3.841           # scipy.stats.chi2.ppf(0.95, 1): indistinguishable from the best
 
 
-class Points:
-    """The measured points of a diagnosis, flattened: y, x, v (vy), err (the camera's vy_err,
-    0 if the data have none), line (index of the point's line), fit (bool: used by the fit);
-    m_dot, m_dot_err and m_fit (whether m_dot is in the fit)."""
-
-    def __init__(self, measured, hold_out=None):
-        # points without a velocity (PIVlab's NaN vectors) carry no information: left out
-        lines = [(y, {k: v[np.isfinite(c["vy"])] for k, v in c.items()})
-                 for y, c in measured.lines()]
-        lines = [(y, c) for y, c in lines if c["vy"].size]
-        if not lines:
-            raise ValueError("the measured data have no points")
-        ys = [y for y, _ in lines]
-        if hold_out is None:
-            hold = set(range(1, len(ys), 2))
-        else:
-            hold = {int(np.argmin([abs(y - h) for y in ys])) for h in hold_out}
-            bad = [h for h in hold_out if min(abs(y - h) for y in ys) > 1e-6]
-            if bad:
-                raise ValueError(f"--hold-out {bad}: no measured line there (lines {ys})")
-            if len(hold) == len(ys):
-                raise ValueError(f"--hold-out {list(hold_out)}: every line held out; the fit "
-                                 "needs at least one")
-        cat = lambda name, fill=np.nan: np.concatenate(
-            [c[name] if name in c else np.full(c["x"].size, fill) for _, c in lines])
-        self.y, self.x, self.v = cat("y"), cat("x"), cat("vy")
-        self.err = np.nan_to_num(cat("vy_err", 0.0), nan=0.0)
-        self.line = np.concatenate([np.full(c["x"].size, i) for i, (_, c) in enumerate(lines)])
-        self.fit = ~np.isin(self.line, sorted(hold))
-        self.ys = ys
-        self.held_ys = [ys[i] for i in sorted(hold)]
-        self.m_dot = measured.mass_flux
-        self.m_dot_err = measured.mass_flux_err or 0.0
-        self.m_fit = self.m_dot is not None and bool(hold)
-
-
-def profiles_of(run_dir):
-    """{y: (x, vy)} of a run directory's profiles.csv, each line sorted by x."""
-    rows = profile_rows(Path(run_dir))
-    return {y: obs.select_line(rows, y) for y in sorted({r["y"] for r in rows})}
-
-
-def sample(profiles, pts, camera=None):
-    """The simulated v at the measured points: each line's profile seen through eq. (M1) with
-    the camera effects `camera` (none: linear interpolation between bins)."""
-    kw = dict(scale=1.0, offset=0.0, window=0.0)
-    kw.update({k[4:]: v for k, v in (camera or {}).items()})
-    out = np.full(pts.v.shape, np.nan)
-    for i, y in enumerate(pts.ys):
-        sel = pts.line == i
-        out[sel] = camera_view(*profiles[_nearest_line(profiles, y)], pts.x[sel], **kw)
-    return out
-
-
-class Model:
-    """A model's prediction at the points: v (array) and m_dot."""
-
-    def __init__(self, v, m_dot):
-        self.v, self.m_dot = np.asarray(v, float), float(m_dot)
-
-
-class Metric:
-    """The noise model of a diagnosis and its chi^2 over the fit points (and m_dot, where the
-    fit uses it):
-
-        C = diag(err_i^2 + (s_sim v_i)^2)  +  g g',     g = s_level (v_1, ..., v_n, m_dot)
-
-    err_i the camera's error, s_sim the simulation's relative point noise (base vs re-seed),
-    and g the simulation's flux level, known only to s_level (the base run's batch-means
-    error of m_dot, relative): every velocity and m_dot scale with it together, so this part of
-    the noise is one correlated mode, not n independent ones (without it, any candidate that
-    shifts the level by 1 % "explains" noise).  chi^2 = r' C^-1 r by Sherman-Morrison.  A point
-    the model has no value at (NaN) counts as a 100 % deviation.
-    """
-
-    def __init__(self, pts, s_sim, s_sim_m, s_level, mask=None):
-        self.pts, self.mask = pts, (pts.fit if mask is None else mask)
-        self.m_on = mask is None and pts.m_fit
-        v = pts.v[self.mask]
-        d = pts.err[self.mask] ** 2 + (s_sim * v) ** 2
-        g = s_level * v
-        if self.m_on:
-            d = np.append(d, pts.m_dot_err ** 2 + (s_sim_m * pts.m_dot) ** 2)
-            g = np.append(g, s_level * pts.m_dot)
-        # a floor, so that noise-free data and an identical re-seed cannot divide by zero
-        d = np.maximum(d, 1e-12 * (np.append(v, pts.m_dot) if self.m_on else v) ** 2 + 1e-300)
-        self.d, self.g = d, g
-        self._gg = 1.0 + float(np.sum(g * g / d))
-
-    def vec(self, model, nan=None):
-        """The model's deviation from the data, model - measured, as the metric's vector (where
-        the model has no value: the measured value, a 100 % deviation, or `nan` if given)."""
-        p = self.pts
-        miss = p.v[self.mask] if nan is None else np.full(p.v[self.mask].shape, nan)
-        r = np.where(np.isfinite(model.v[self.mask]), model.v[self.mask] - p.v[self.mask], miss)
-        return np.append(r, model.m_dot - p.m_dot) if self.m_on else r
-
-    def dot(self, a, b):
-        """a' C^-1 b."""
-        a, b = np.nan_to_num(a), np.nan_to_num(b)
-        ga, gb = np.sum(self.g * a / self.d), np.sum(self.g * b / self.d)
-        return float(np.sum(a * b / self.d) - ga * gb / self._gg)
-
-    def chi2(self, model):
-        r = self.vec(model)
-        return self.dot(r, r)
-
-
-def _delta(model, pts, mask):
-    return obs.delta(model.v[mask], pts.v[mask])["delta"]
-
-
-def _linear_fit(m0, m1, metric):
-    """a minimising chi^2 of m0 + a (m1 - m0) (closed form), and the information d'C^-1 d."""
-    d = metric.vec(m1) - metric.vec(m0)
-    r = -metric.vec(m0)
-    den = metric.dot(d, d)
-    return (metric.dot(d, r) / den if den > 0 else 0.0), den
-
-
-def _interp_model(evals, u):
-    """The piecewise-linear model in u through the runs evals = [(u_j, Model_j)] (sorted by u),
-    extrapolated linearly from the two end runs."""
-    us = np.array([e[0] for e in evals])
-    j = int(np.clip(np.searchsorted(us, u) - 1, 0, len(us) - 2))
-    (ua, ma), (ub, mb) = evals[j], evals[j + 1]
-    t = (u - ua) / (ub - ua)
-    return Model(ma.v + t * (mb.v - ma.v), ma.m_dot + t * (mb.m_dot - ma.m_dot))
-
-
-def _minimise_1d(f, lo, hi, n_grid=201):
-    """argmin of f on [lo, hi]: the best of a grid, polished by bounded Brent (scipy)."""
-    from scipy.optimize import minimize_scalar
-    g = np.linspace(lo, hi, n_grid)
-    vals = np.array([f(u) for u in g])
-    i = int(np.argmin(vals))
-    a, b = g[max(i - 1, 0)], g[min(i + 1, n_grid - 1)]
-    if b > a:
-        r = minimize_scalar(f, bounds=(a, b), method="bounded", options={"xatol": 1e-6 * (hi - lo)})
-        if r.fun < vals[i]:
-            return float(r.x), float(r.fun)
-    return float(g[i]), float(vals[i])
-
-
-def _stderr(effect, u_best, evals, metric, birge, seed_dev):
-    """sigma of the fitted value, from the local slope J = dv/du of the runs bracketing u_best
-    (least squares in u in the metric C^-1):
-
-        data part   sigma_d^2 = B / (J' C^-1 J)          (the points' errors, Birge-scaled)
-        seed part   sigma_s   = |J' C^-1 delta| / (J' C^-1 J)   (the shift of u that a run's
-                    own noise, delta = (reseed - run) / sqrt 2, would cause; the largest of the
-                    pairs in seed_dev: the base's, and the cause's at its fitted value)
-
-    and sigma_u^2 = sigma_d^2 + sigma_s^2, in the value's units (times q for log-scaled)."""
-    if len(evals) < 2:
-        return float("nan")
-    us = np.array([e[0] for e in evals])
-    j = int(np.clip(np.searchsorted(us, u_best) - 1, 0, len(us) - 2))
-    (ua, ma), (ub, mb) = evals[j], evals[j + 1]
-    # points where either run has no value (the obstacle's bins moving in or out) carry no
-    # slope: their 100 % deviations jump, they do not vary
-    both = metric.vec(ma, nan=np.nan) - metric.vec(mb, nan=np.nan)
-    J = np.where(np.isfinite(both), metric.vec(mb) - metric.vec(ma), 0.0) / (ub - ua)
-    info = metric.dot(J, J)
-    proj = max(abs(metric.dot(J, dev)) for dev in seed_dev)
-    if info <= 0:
-        return float("inf")
-    s_u = math.sqrt(birge / info + (proj / info) ** 2)
-    return effect.from_u(u_best) * s_u if effect.log else s_u
-
-
 def solver_candidates(case, names=None):
     """{name: q0} of the parameter and physics effects that apply to the case (names: a subset)."""
     out = {}
@@ -331,14 +149,19 @@ def solver_candidates(case, names=None):
 
 
 def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3, max_runs=4,
-             runs_dir=None, log=print):
+             runs_dir=None, log=print, camera=None, exclude=(), base_dirs=None, free=()):
     """The diagnosis of `case` against `measured` (MeasuredData); runs go to runs_dir (default
     out/runs), where earlier runs of the same cases are reused.  run(case, dir) ->
     run_summary: how one case is run (default fempic.study.runner.runner(reuse=True), the first
     batch of runs then side by side in worker processes; a given run makes them one after the
     other); a run that fails is retried once with another seed, one that fails twice is in
     ``failed_runs``; names: the candidates to try (default all that apply); refine: how many solver candidates are refined; max_runs: runs per refined
-    candidate beyond its probe.  Returns the diagnosis.json dict (interfaces.md)."""
+    candidate beyond its probe; camera: measurement effects already set ({name: value}: every
+    run is seen through them); exclude: effect names not tried; base_dirs: the directories of
+    the base run and its re-seed, when they exist elsewhere (``diagnose_causes``); free: the
+    causes already set that every candidate may adjust along their measured responses
+    (``_direction`` of the diagnosis that named them; Metric.with_free).  Returns the
+    diagnosis.json dict (interfaces.md)."""
     from fempic.study import runner as runs
     for what, v in (("--refine", refine), ("--max-runs", max_runs)):
         if not isinstance(v, int) or v < 0:
@@ -356,17 +179,23 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     runs_dir = Path(runs_dir) if runs_dir is not None else out / "runs"
     pts = Points(measured, hold_out)
     case = apply_overrides(case, {"observe.lines_y": sorted({round(y, 9) for y in pts.ys})})
-    cands = solver_candidates(case, names)
-    na = [n for n in (names or ()) if EFFECTS[n].kind != "measurement" and n not in cands]
+    camera = dict(camera or {})
+    cands = {n: q for n, q in solver_candidates(case, names).items() if n not in exclude}
+    na = [n for n in (names or ()) if EFFECTS[n].kind != "measurement" and n not in cands
+          and n not in exclude]
     if na:
         raise CaseError(f"--candidates {','.join(na)}: does not apply to this case "
                         "(obstacle_friction refines the Coulomb bed: needs frictional.model = "
                         "coulomb)")
 
     # 3. base, re-seed, one probe per solver candidate (in parallel where cores allow)
-    jobs = [(case, runs_dir / "base"),
-            (apply_overrides(case, {"particles.seed": case.particles.seed + 1}),
-             runs_dir / "base_seed2")]
+    reseed = apply_overrides(case, {"particles.seed": case.particles.seed + 1})
+    bd = (runs_dir / "base", runs_dir / "base_seed2")
+    if base_dirs is not None and MPI.COMM_WORLD.bcast(
+            all(runs.cached(c, d) is not None for c, d in zip((case, reseed), base_dirs))
+            if MPI.COMM_WORLD.rank == 0 else None):
+        bd = base_dirs                  # the base and its re-seed exist: not run again
+    jobs = [(case, Path(bd[0])), (reseed, Path(bd[1]))]
     probes = {}
     for n, q0 in cands.items():
         q1 = EFFECTS[n].probe(q0)
@@ -391,7 +220,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     jobs, sums = jobs[:2] + [jobs[2 + k] for k in keep], sums[:2] + [sums[2 + k] for k in keep]
     cands = {n: q for n, q in cands.items() if n not in failed}
     profs = [profiles_of(d) for _, d in jobs]
-    models = [Model(sample(pr, pts), r["m_dot"]) for pr, r in zip(profs, sums)]
+    models = [Model(sample(pr, pts, camera), r["m_dot"]) for pr, r in zip(profs, sums)]
     base, reseed = models[0], models[1]
     ok = np.isfinite(base.v) & np.isfinite(reseed.v) & (pts.v != 0)
     s_sim = float(np.sqrt(np.mean(((base.v[ok] - reseed.v[ok]) / pts.v[ok]) ** 2) / 2))
@@ -400,6 +229,9 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     s_level = (m_err / base.m_dot if m_err is not None and np.isfinite(m_err) and base.m_dot > 0
                else s_sim_m)
     metric = Metric(pts, s_sim, s_sim_m, s_level)
+    if free:
+        metric = metric.with_free([response(f, metric, profs[0], base, pts, camera)
+                                   for f in free])
     seed_dev = (metric.vec(reseed) - metric.vec(base)) / math.sqrt(2)
     chi2 = metric.chi2
     chi2_0 = chi2(base)
@@ -409,36 +241,36 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     # measurement candidates: exact, on the base run's profiles
     base_prof = profs[0]
     for n, e in EFFECTS.items():
-        if e.kind != "measurement" or (names is not None and n not in names):
+        if (e.kind != "measurement" or (names is not None and n not in names) or n in exclude
+                or n in camera):
             continue
-        def f(u, n=n, e=e):
-            return chi2(Model(sample(base_prof, pts, {n: e.from_u(u)}), base.m_dot))
-        u_best, c2 = _minimise_1d(f, *e.u_bounds())
+        def seen(u, n=n, e=e):
+            return Model(sample(base_prof, pts, {**camera, n: e.from_u(u)}), base.m_dot)
+        u_best, c2 = minimise_1d(lambda u: chi2(seen(u)), *e.u_bounds())
         q = e.from_u(u_best)
-        m = Model(sample(base_prof, pts, {n: q}), base.m_dot)
+        m = seen(u_best)
         h = 1e-3 * (e.u_bounds()[1] - e.u_bounds()[0])
-        evals = [(u_best - h, Model(sample(base_prof, pts, {n: e.from_u(u_best - h)}),
-                                    base.m_dot)),
-                 (u_best + h, Model(sample(base_prof, pts, {n: e.from_u(u_best + h)}),
-                                    base.m_dot))]
+        evals = [(u_best - h, seen(u_best - h)), (u_best + h, seen(u_best + h))]
         results[n] = dict(value=q, chi2=c2, model=m, evals=evals, u=u_best, refined="exact",
                           runs=0)
     # solver candidates, screened on the straight line through base and probe
     for k, (n, q0) in enumerate(cands.items()):
         e, m1 = EFFECTS[n], models[2 + k]
         u0, u1 = float(e.to_u(q0)), float(e.to_u(probes[n]))
-        a, _ = _linear_fit(base, m1, metric)
+        a, _ = linear_fit(base, m1, metric)
         lo_u, hi_u = e.u_bounds()
         u = float(np.clip(u0 + a * (u1 - u0), lo_u, hi_u))
         evals = sorted([(u0, base), (u1, m1)], key=lambda t: t[0])
-        mlin = _interp_model(evals, u)
+        mlin = interp_model(evals, u)
         results[n] = dict(value=e.from_u(u), chi2=chi2(mlin), model=mlin,
-                          evals=evals, u=u, refined=False, runs=1)
+                          evals=evals, u=u, refined=False, runs=1,
+                          dirs={u0: jobs[0][1], u1: jobs[2 + k][1]})
     # 4. refine the best solver candidates with real runs
     order = sorted(cands, key=lambda n: results[n]["chi2"])[:max(0, refine)]
 
     def one(n):
-        return _refine(n, results[n], case, pts, metric, runs_dir, run, max_runs, log, failed)
+        return _refine(n, results[n], case, pts, metric, runs_dir, run, max_runs, log, failed,
+                       camera)
     if MPI.COMM_WORLD.size == 1:        # serial: the candidates' runs side by side (threads)
         from concurrent.futures import ThreadPoolExecutor
         with ThreadPoolExecutor(max_workers=runs.workers_for(len(order))) as pool:
@@ -458,6 +290,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     cause = best if best and (chi2_0 - results[best]["chi2"]) / birge > cause_chi2 else "none"
     ranked = sorted(results, key=lambda n: results[n]["chi2"])
     devs = [seed_dev]
+    next_base = None            # the runs of the case with the cause set, if both exist
     if cause != "none" and EFFECTS[cause].kind != "measurement":
         # the run-to-run noise where the fit landed: the cause's best run, re-seeded
         c = apply_effects(case, {cause: results[cause]["value"]})
@@ -470,18 +303,39 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
                 "uses the base case's seed noise alone")
             failed[f"{cause} (re-seeded)"] = str(e)
         else:
-            again = Model(sample(profiles_of(d), pts), summ["m_dot"])
+            again = Model(sample(profiles_of(d), pts, camera), summ["m_dot"])
             devs.append((metric.vec(again) - metric.vec(results[cause]["model"]))
                         / math.sqrt(2))
+            best_dir = results[cause].get("dirs", {}).get(results[cause]["u"])
+            if best_dir is not None:
+                next_base = (best_dir, d)
+    direction = None            # the cause's measured response, for diagnose_causes
+    if cause != "none":
+        r = results[cause]
+        direction = dict(name=cause, kind=EFFECTS[cause].kind, u=r["u"])
+        if EFFECTS[cause].kind != "measurement":
+            us = np.array([u for u, _ in r["evals"]])
+            j = int(np.clip(np.searchsorted(us, r["u"]) - 1, 0, len(us) - 2))
+            direction["runs"] = tuple((u, r["dirs"][u], m.m_dot) for u, m in r["evals"][j:j + 2])
+    # the causes already set, moved along their responses with the cause (or with none)
+    b = metric.shift(results[cause]["model"] if cause != "none" else base)
+    adjust = {}
+    for f, bj, sj in zip(free, b, metric.free_sigma()):
+        e = EFFECTS[f["name"]]
+        lo_u, hi_u = e.u_bounds()
+        u = float(np.clip(f["u"] + bj, lo_u, hi_u))
+        s_u = math.sqrt(birge) * sj
+        adjust[f["name"]] = dict(value=e.from_u(u), u=u,
+                                 stderr=e.from_u(u) * s_u if e.log else s_u)
     cand_out = []
     for rank, n in enumerate(ranked, 1):
         r, e = results[n], EFFECTS[n]
-        se = _stderr(e, r["u"], r["evals"], metric, birge, devs if n == cause else [seed_dev])
+        se = stderr_of(e, r["u"], r["evals"], metric, birge, devs if n == cause else [seed_dev])
         r["stderr"] = se
         cand_out.append(dict(
             name=n, kind=e.kind, key=e.key, fitted={n: dict(value=r["value"], stderr=se)},
-            delta_after=_delta(r["model"], pts, np.ones_like(pts.fit)),
-            held_out_delta_after=_delta(r["model"], pts, ~pts.fit) if (~pts.fit).any() else None,
+            delta_after=delta_of(r["model"], pts, np.ones_like(pts.fit)),
+            held_out_delta_after=delta_of(r["model"], pts, ~pts.fit) if (~pts.fit).any() else None,
             chi2=r["chi2"], score=r["chi2"] / dof, rank=rank, refined=r["refined"],
             at_bound=bool(min(abs(r["value"] - e.lo), abs(r["value"] - e.hi))
                           <= 1e-6 * (e.hi - e.lo)),
@@ -492,10 +346,10 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     after = results[cause]["model"] if cause != "none" else base
     every = np.ones_like(pts.fit)
     held = ~pts.fit
-    gain = dict(delta_before=_delta(base, pts, every), delta_after=_delta(after, pts, every))
+    gain = dict(delta_before=delta_of(base, pts, every), delta_after=delta_of(after, pts, every))
     if held.any():
-        gain.update(held_out_delta_before=_delta(base, pts, held),
-                    held_out_delta_after=_delta(after, pts, held))
+        gain.update(held_out_delta_before=delta_of(base, pts, held),
+                    held_out_delta_after=delta_of(after, pts, held))
     elif pts.m_dot:                   # one line: m_dot is what the fit did not use
         gain.update(held_out_delta_before=abs(base.m_dot / pts.m_dot - 1),
                     held_out_delta_after=abs(after.m_dot / pts.m_dot - 1))
@@ -514,19 +368,106 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
                   m_dot_measured=pts.m_dot, m_dot_in_fit=pts.m_fit),
         thresholds=dict(cause_chi2=cause_chi2, cause_p=CAUSE_P, confound_chi2=CONFOUND_CHI2))
     rep["_models"] = dict(base=base, after=after, pts=pts)      # for the plots; not written
+    rep["adjusted"] = adjust
+    rep["_next_base"], rep["_direction"] = next_base, direction      # for diagnose_causes
     return rep
 
 
-def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed):
+def diagnose_causes(case, measured, out, max_causes=1, runs_dir=None, log=print, **kw):
+    """Several causes, one after the other (forward selection with refitting): `diagnose`;
+    the cause set at its fitted value (a solver cause in the case, a measurement cause in the
+    camera through which every run is seen); diagnose again, until the cause is "none" or
+    `max_causes` causes are set.  In every later step the causes already set are free along
+    their measured responses (Metric.with_free): each candidate is fitted together with small
+    moves of them, the base case too, so a new cause must explain what adjusting the old ones
+    cannot, and the old ones are moved to where the new cause leaves them (``adjusted``).
+    A cause set is not tried again.  Runs of a step with solver causes set go to
+    runs_dir/after_<cause>=<value>[+...]; when the case of the next step is the cause's best
+    run (no earlier cause moved), that run and its re-seed are its base.
+
+    Returns the first step's diagnosis.json dict (``cause`` is the first cause) with
+    ``causes`` (per cause: step named, name, kind, key, value (final), value_named, stderr,
+    confounded_with, the step's gain and its top candidates), ``stopped`` ("none": the last
+    step named no cause; "max_causes") and ``gain_all`` (Delta of the case as given and with
+    every cause set: the last step's base run when it stopped at "none")."""
+    if not isinstance(max_causes, int) or max_causes < 1:
+        raise CaseError(f"--max-causes {max_causes!r}: must be a whole number >= 1")
+    runs_dir = Path(runs_dir) if runs_dir is not None else Path(out) / "runs"
+    camera, solver, free, steps, base_dirs = {}, {}, [], [], None
+    named, step_runs = {}, runs_dir
+    while True:
+        rep = diagnose(apply_effects(case, solver), measured, out, runs_dir=step_runs, log=log,
+                       camera=camera, exclude=(*camera, *solver), base_dirs=base_dirs,
+                       free=free, **kw)
+        steps.append(rep)
+        c = rep["cause"]
+        if c == "none" or len(steps) == max_causes:
+            break
+        moved = False
+        for n, a in rep["adjusted"].items():          # the earlier causes, moved with c
+            (camera if EFFECTS[n].kind == "measurement" else solver)[n] = a["value"]
+            moved |= EFFECTS[n].kind != "measurement"
+            next(f for f in free if f["name"] == n)["u"] = a["u"]
+            named[n]["stderr"] = max(named[n]["stderr"], a["stderr"])
+        value = rep["fitted"][c]["value"]
+        named[c] = dict(step=len(steps), value_named=value, stderr=rep["fitted"][c]["stderr"])
+        free.append(rep["_direction"])
+        log(f"diagnose: cause {len(steps)} is {c} = {value:.6g}; set, and diagnosed again")
+        if EFFECTS[c].kind == "measurement":
+            camera[c] = value           # the solver's runs are the same, seen through it
+            base_dirs = base_dirs if not moved else None
+        else:
+            solver[c] = value
+            base_dirs = None if moved else rep["_next_base"]
+        if solver:
+            step_runs = runs_dir / ("after_" + "+".join(f"{n}={v:.6g}"
+                                                        for n, v in solver.items()))
+    causes = []
+    for n, v in {**solver, **camera}.items():
+        r = steps[named[n]["step"] - 1]
+        cand = next(x for x in r["candidates"] if x["name"] == n)
+        causes.append(dict(step=named[n]["step"], name=n, kind=cand["kind"], key=cand["key"],
+                           value=v, value_named=named[n]["value_named"],
+                           stderr=named[n]["stderr"], confounded_with=r["confounded_with"],
+                           gain=r["gain"], top=[dict(name=x["name"], score=x["score"])
+                                                for x in r["candidates"][:3]]))
+    last = steps[-1]
+    if last["cause"] != "none":         # stopped at max_causes: the last cause with them
+        v = last["fitted"][last["cause"]]
+        cand = next(x for x in last["candidates"] if x["name"] == last["cause"])
+        causes.append(dict(step=len(steps), name=last["cause"], kind=cand["kind"],
+                           key=cand["key"], value=v["value"], value_named=v["value"],
+                           stderr=v["stderr"], confounded_with=last["confounded_with"],
+                           gain=last["gain"], top=[dict(name=x["name"], score=x["score"])
+                                                   for x in last["candidates"][:3]]))
+    causes.sort(key=lambda c: c["step"])
+    first = steps[0]
+    pts = first["_models"]["pts"]
+    base, after = first["_models"]["base"], last["_models"]["after"]
+    every, held = np.ones_like(pts.fit), ~pts.fit
+    gain_all = dict(delta_before=delta_of(base, pts, every), delta_after=delta_of(after, pts, every))
+    if held.any():
+        gain_all.update(held_out_delta_before=delta_of(base, pts, held),
+                        held_out_delta_after=delta_of(after, pts, held))
+    out_rep = {k: v for k, v in first.items() if not k.startswith("_")}
+    out_rep.update(causes=causes, gain_all=gain_all, max_causes=max_causes,
+                   stopped="none" if last["cause"] == "none" else "max_causes",
+                   failed_runs={k: v for r in steps for k, v in r["failed_runs"].items()})
+    out_rep["_models"] = dict(base=base, after=after, pts=pts)
+    return out_rep
+
+
+def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed, camera=None):
     """Stage 3 for one solver candidate: runs at the piecewise-linear model's minimum.  A run
     that fails twice ends the refinement at the runs made (noted in `failed`)."""
     from fempic.study import runner as runs
     e = EFFECTS[n]
     lo_u, hi_u = e.u_bounds()
     evals = list(res["evals"])
+    dirs = dict(res.get("dirs", {}))
     n_runs = res["runs"]
     for _ in range(max_runs):
-        u, _c = _minimise_1d(lambda u: metric.chi2(_interp_model(evals, u)),
+        u, _c = minimise_1d(lambda u: metric.chi2(interp_model(evals, u)),
                              lo_u, hi_u)
         near = min(abs(u - ue) for ue, _ in evals)
         if near < 0.03 * (hi_u - lo_u):
@@ -541,13 +482,14 @@ def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed):
             log(f"diagnose: refining {n} stopped, the run at {q:.6g} failed twice")
             failed[f"{n}={q:.6g}"] = str(e)
             break
-        evals = sorted(evals + [(u, Model(sample(profiles_of(d), pts), summ["m_dot"]))],
-                       key=lambda t: t[0])
+        evals = sorted(evals + [(u, Model(sample(profiles_of(d), pts, camera),
+                                          summ["m_dot"]))], key=lambda t: t[0])
+        dirs[u] = d
         n_runs += 1
     # the candidate's figures are those of its best real run
     u_b, m_b = min(evals, key=lambda t: metric.chi2(t[1]))
     return dict(value=e.from_u(u_b), chi2=metric.chi2(m_b), model=m_b,
-                evals=evals, u=u_b, refined=True, runs=n_runs)
+                evals=evals, u=u_b, refined=True, runs=n_runs, dirs=dirs)
 
 
 def report_md(rep, case_path):
@@ -588,6 +530,26 @@ def report_md(rep, case_path):
                      f"{pv['stderr']:.2g} | {c['score']:.3g} | {c['delta_after']:.3f} | {how} |")
     lines += ["", f"Base case: chi^2/dof {rep['base']['score']:.3g}, m_dot "
               f"{rep['base']['mass_flux']:.1f} (measured {rep['data']['m_dot_measured']})."]
+    if rep.get("max_causes", 1) > 1:
+        ga = rep["gain_all"]
+        lines += ["", f"## Causes, one after the other (--max-causes {rep['max_causes']})", "",
+                  "Each cause set at its fitted value, then the diagnosis again "
+                  + ("until it named no cause." if rep["stopped"] == "none"
+                     else f"until {rep['max_causes']} causes were set."), "",
+                  "| step | cause | kind | fitted | Delta, before -> after | held-out | "
+                  "confounded with |", "|---|---|---|---|---|---|---|"]
+        for c in rep["causes"]:
+            g = c["gain"]
+            lines.append(
+                f"| {c['step']} | {c['name']} | {c['kind']} | {c['value']:.4g} +- "
+                f"{c['stderr']:.2g} | {g['delta_before']:.3f} -> {g['delta_after']:.3f} | "
+                f"{g.get('held_out_delta_before', nan):.3f} -> "
+                f"{g.get('held_out_delta_after', nan):.3f} | "
+                f"{', '.join(c['confounded_with']) or '-'} |")
+        lines += ["", f"With every cause set: Delta {ga['delta_before']:.3f} -> "
+                  f"{ga['delta_after']:.3f}, held out "
+                  f"{ga.get('held_out_delta_before', nan):.3f} -> "
+                  f"{ga.get('held_out_delta_after', nan):.3f}."]
     if rep.get("failed_runs"):
         lines += ["", "Runs that failed twice (once more with another seed), left out:"]
         lines += [f"- {what}: {why.splitlines()[0]}" for what, why in rep["failed_runs"].items()]
@@ -600,8 +562,9 @@ def diagnose_cmd(args):
     from fempic.observe.output import write_json
     meas = args.measured_data
     args.out.mkdir(parents=True, exist_ok=True)
-    rep = diagnose(args.case, meas, args.out, names=args.candidates, hold_out=args.hold_out, refine=args.refine,
-                   max_runs=args.max_runs, runs_dir=args.runs)
+    rep = diagnose_causes(args.case, meas, args.out, max_causes=args.max_causes,
+                          names=args.candidates, hold_out=args.hold_out, refine=args.refine,
+                          max_runs=args.max_runs, runs_dir=args.runs)
     models = rep.pop("_models")
     if MPI.COMM_WORLD.rank == 0:
         write_json(args.out / "diagnosis.json", rep)
@@ -609,8 +572,11 @@ def diagnose_cmd(args):
         plots.plot_diagnosis(models["pts"], models["base"], models["after"], rep,
                              args.out / "diagnosis.png")
         plots.plot_candidates(rep, args.out / "candidates.png")
-        g = rep["gain"]
-        print(f"cause: {rep['cause']} {rep['fitted']}; Delta {g['delta_before']:.3f} -> "
-              f"{g['delta_after']:.3f}, held out {g.get('held_out_delta_before', float('nan')):.3f}"
-              f" -> {g.get('held_out_delta_after', float('nan')):.3f}; {args.out / 'diagnosis.md'}")
+        g = rep["gain_all"]
+        named = ", ".join(f"{c['name']} = {c['value']:.4g} +- {c['stderr']:.2g}"
+                          for c in rep["causes"]) or "none"
+        print(f"cause{'s' if len(rep['causes']) > 1 else ''}: {named}; Delta "
+              f"{g['delta_before']:.3f} -> {g['delta_after']:.3f}, held out "
+              f"{g.get('held_out_delta_before', float('nan')):.3f} -> "
+              f"{g.get('held_out_delta_after', float('nan')):.3f}; {args.out / 'diagnosis.md'}")
     return 0

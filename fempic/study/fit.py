@@ -1,0 +1,261 @@
+"""The measured points, the noise model and the one-parameter fits of a diagnosis
+(fempic.study.diagnosis): measured data flattened into points with their errors (`Points`), a
+run's profiles seen at them through the camera (`sample`), the covariance of the data and the
+simulation's own noise with its chi^2 (`Metric`, with free directions: causes already set),
+and the fits on it: the closed-form step along a linear response, the piecewise-linear model
+through a candidate's runs, a bounded 1-D minimum, and the fitted value's standard error."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from fempic.observe import observables as obs
+from fempic.study.effects import EFFECTS, camera_view
+
+__all__ = ["Metric", "Model", "Points", "delta_of", "interp_model", "linear_fit", "minimise_1d",
+           "nearest_line", "profile_rows", "profiles_of", "response", "sample", "stderr_of"]
+
+
+def nearest_line(ys, y):
+    """The simulated line (of heights ys) a measured line at y is compared with: the nearest,
+    which must lie within 1 um."""
+    y_sim = min(ys, key=lambda v: abs(v - y))
+    if abs(y_sim - y) > 1e-6:
+        raise ValueError(f"measured line y = {y} m has no simulated line (lines: {sorted(ys)})")
+    return y_sim
+
+
+def profile_rows(out):
+    """A run directory's profiles.csv as rows {y, x, vy, vx} (what camera_sample samples)."""
+    from fempic.observe.measured import read_measured
+    data = read_measured(out / "profiles.csv")
+    c = data.columns
+    return [dict(y=float(c["y"][i]), x=float(c["x"][i]), vy=float(c["vy"][i]),
+                 vx=float(c["vx"][i])) for i in range(c["y"].size)]
+
+
+class Points:
+    """The measured points of a diagnosis, flattened: y, x, v (vy), err (the camera's vy_err,
+    0 if the data have none), line (index of the point's line), fit (bool: used by the fit);
+    m_dot, m_dot_err and m_fit (whether m_dot is in the fit)."""
+
+    def __init__(self, measured, hold_out=None):
+        # points without a velocity (PIVlab's NaN vectors) carry no information: left out
+        lines = [(y, {k: v[np.isfinite(c["vy"])] for k, v in c.items()})
+                 for y, c in measured.lines()]
+        lines = [(y, c) for y, c in lines if c["vy"].size]
+        if not lines:
+            raise ValueError("the measured data have no points")
+        ys = [y for y, _ in lines]
+        if hold_out is None:
+            hold = set(range(1, len(ys), 2))
+        else:
+            hold = {int(np.argmin([abs(y - h) for y in ys])) for h in hold_out}
+            bad = [h for h in hold_out if min(abs(y - h) for y in ys) > 1e-6]
+            if bad:
+                raise ValueError(f"--hold-out {bad}: no measured line there (lines {ys})")
+            if len(hold) == len(ys):
+                raise ValueError(f"--hold-out {list(hold_out)}: every line held out; the fit "
+                                 "needs at least one")
+        cat = lambda name, fill=np.nan: np.concatenate(
+            [c[name] if name in c else np.full(c["x"].size, fill) for _, c in lines])
+        self.y, self.x, self.v = cat("y"), cat("x"), cat("vy")
+        self.err = np.nan_to_num(cat("vy_err", 0.0), nan=0.0)
+        self.line = np.concatenate([np.full(c["x"].size, i) for i, (_, c) in enumerate(lines)])
+        self.fit = ~np.isin(self.line, sorted(hold))
+        self.ys = ys
+        self.held_ys = [ys[i] for i in sorted(hold)]
+        self.m_dot = measured.mass_flux
+        self.m_dot_err = measured.mass_flux_err or 0.0
+        self.m_fit = self.m_dot is not None and bool(hold)
+
+
+def profiles_of(run_dir):
+    """{y: (x, vy)} of a run directory's profiles.csv, each line sorted by x."""
+    rows = profile_rows(Path(run_dir))
+    return {y: obs.select_line(rows, y) for y in sorted({r["y"] for r in rows})}
+
+
+def sample(profiles, pts, camera=None):
+    """The simulated v at the measured points: each line's profile seen through eq. (M1) with
+    the camera effects `camera` (none: linear interpolation between bins)."""
+    kw = dict(scale=1.0, offset=0.0, window=0.0)
+    kw.update({k[4:]: v for k, v in (camera or {}).items()})
+    out = np.full(pts.v.shape, np.nan)
+    for i, y in enumerate(pts.ys):
+        sel = pts.line == i
+        out[sel] = camera_view(*profiles[nearest_line(profiles, y)], pts.x[sel], **kw)
+    return out
+
+
+class Model:
+    """A model's prediction at the points: v (array) and m_dot."""
+
+    def __init__(self, v, m_dot):
+        self.v, self.m_dot = np.asarray(v, float), float(m_dot)
+
+
+class Metric:
+    """The noise model of a diagnosis and its chi^2 over the fit points (and m_dot, where the
+    fit uses it):
+
+        C = diag(err_i^2 + (s_sim v_i)^2)  +  g g',     g = s_level (v_1, ..., v_n, m_dot)
+
+    err_i the camera's error, s_sim the simulation's relative point noise (base vs re-seed),
+    and g the simulation's flux level, known only to s_level (the base run's batch-means
+    error of m_dot, relative): every velocity and m_dot scale with it together, so this part of
+    the noise is one correlated mode, not n independent ones (without it, any candidate that
+    shifts the level by 1 % "explains" noise).  chi^2 = r' C^-1 r by Sherman-Morrison.  A point
+    the model has no value at (NaN) counts as a 100 % deviation.
+
+    Free directions (``with_free``: the measured responses J_j = dv/du_j of causes already set,
+    per unit of their u) are nuisance parameters: every model may move along them at no cost,
+    so chi^2 = min_b (r + J b)' C^-1 (r + J b), and ``dot`` is the metric projected off them
+    (a' C^-1 b - (J' C^-1 a)' (J' C^-1 J)^-1 (J' C^-1 b)); ``shift(model)`` is that b.
+    """
+
+    free = ()
+
+    def __init__(self, pts, s_sim, s_sim_m, s_level, mask=None):
+        self.pts, self.mask = pts, (pts.fit if mask is None else mask)
+        self.m_on = mask is None and pts.m_fit
+        v = pts.v[self.mask]
+        d = pts.err[self.mask] ** 2 + (s_sim * v) ** 2
+        g = s_level * v
+        if self.m_on:
+            d = np.append(d, pts.m_dot_err ** 2 + (s_sim_m * pts.m_dot) ** 2)
+            g = np.append(g, s_level * pts.m_dot)
+        # a floor, so that noise-free data and an identical re-seed cannot divide by zero
+        d = np.maximum(d, 1e-12 * (np.append(v, pts.m_dot) if self.m_on else v) ** 2 + 1e-300)
+        self.d, self.g = d, g
+        self._gg = 1.0 + float(np.sum(g * g / d))
+
+    def vec(self, model, nan=None):
+        """The model's deviation from the data, model - measured, as the metric's vector (where
+        the model has no value: the measured value, a 100 % deviation, or `nan` if given)."""
+        p = self.pts
+        miss = p.v[self.mask] if nan is None else np.full(p.v[self.mask].shape, nan)
+        r = np.where(np.isfinite(model.v[self.mask]), model.v[self.mask] - p.v[self.mask], miss)
+        return np.append(r, model.m_dot - p.m_dot) if self.m_on else r
+
+    def _dot(self, a, b):
+        """a' C^-1 b (Sherman-Morrison), no free directions."""
+        a, b = np.nan_to_num(a), np.nan_to_num(b)
+        ga, gb = np.sum(self.g * a / self.d), np.sum(self.g * b / self.d)
+        return float(np.sum(a * b / self.d) - ga * gb / self._gg)
+
+    def with_free(self, directions):
+        """This metric with the vectors `directions` (each of vec's length) free."""
+        import copy
+        m = copy.copy(self)
+        m.free = [np.nan_to_num(np.asarray(j, float)) for j in directions]
+        if m.free:
+            m._G = np.array([[self._dot(a, b) for b in m.free] for a in m.free])
+            m._Ginv = np.linalg.pinv(m._G)
+        return m
+
+    def _proj(self, a):
+        return np.array([self._dot(j, a) for j in self.free])
+
+    def dot(self, a, b):
+        """a' C^-1 b, projected off the free directions."""
+        if not self.free:
+            return self._dot(a, b)
+        return self._dot(a, b) - float(self._proj(a) @ self._Ginv @ self._proj(b))
+
+    def shift(self, model):
+        """b minimising chi^2 of the model moved along the free directions (one per direction)."""
+        if not self.free:
+            return np.zeros(0)
+        return -self._Ginv @ self._proj(self.vec(model))
+
+    def free_sigma(self):
+        """sqrt of the diagonal of (J' C^-1 J)^-1: each free direction's data error (in u)."""
+        return np.sqrt(np.maximum(np.diag(self._Ginv), 0.0)) if self.free else np.zeros(0)
+
+    def chi2(self, model):
+        r = self.vec(model)
+        return self.dot(r, r)
+
+
+def delta_of(model, pts, mask):
+    return obs.delta(model.v[mask], pts.v[mask])["delta"]
+
+
+def linear_fit(m0, m1, metric):
+    """a minimising chi^2 of m0 + a (m1 - m0) (closed form), and the information d'C^-1 d."""
+    d = metric.vec(m1) - metric.vec(m0)
+    r = -metric.vec(m0)
+    den = metric.dot(d, d)
+    return (metric.dot(d, r) / den if den > 0 else 0.0), den
+
+
+def interp_model(evals, u):
+    """The piecewise-linear model in u through the runs evals = [(u_j, Model_j)] (sorted by u),
+    extrapolated linearly from the two end runs."""
+    us = np.array([e[0] for e in evals])
+    j = int(np.clip(np.searchsorted(us, u) - 1, 0, len(us) - 2))
+    (ua, ma), (ub, mb) = evals[j], evals[j + 1]
+    t = (u - ua) / (ub - ua)
+    return Model(ma.v + t * (mb.v - ma.v), ma.m_dot + t * (mb.m_dot - ma.m_dot))
+
+
+def minimise_1d(f, lo, hi, n_grid=201):
+    """argmin of f on [lo, hi]: the best of a grid, polished by bounded Brent (scipy)."""
+    from scipy.optimize import minimize_scalar
+    g = np.linspace(lo, hi, n_grid)
+    vals = np.array([f(u) for u in g])
+    i = int(np.argmin(vals))
+    a, b = g[max(i - 1, 0)], g[min(i + 1, n_grid - 1)]
+    if b > a:
+        r = minimize_scalar(f, bounds=(a, b), method="bounded", options={"xatol": 1e-6 * (hi - lo)})
+        if r.fun < vals[i]:
+            return float(r.x), float(r.fun)
+    return float(g[i]), float(vals[i])
+
+
+def stderr_of(effect, u_best, evals, metric, birge, seed_dev):
+    """sigma of the fitted value, from the local slope J = dv/du of the runs bracketing u_best
+    (least squares in u in the metric C^-1):
+
+        data part   sigma_d^2 = B / (J' C^-1 J)          (the points' errors, Birge-scaled)
+        seed part   sigma_s   = |J' C^-1 delta| / (J' C^-1 J)   (the shift of u that a run's
+                    own noise, delta = (reseed - run) / sqrt 2, would cause; the largest of the
+                    pairs in seed_dev: the base's, and the cause's at its fitted value)
+
+    and sigma_u^2 = sigma_d^2 + sigma_s^2, in the value's units (times q for log-scaled)."""
+    if len(evals) < 2:
+        return float("nan")
+    us = np.array([e[0] for e in evals])
+    j = int(np.clip(np.searchsorted(us, u_best) - 1, 0, len(us) - 2))
+    (ua, ma), (ub, mb) = evals[j], evals[j + 1]
+    # points where either run has no value (the obstacle's bins moving in or out) carry no
+    # slope: their 100 % deviations jump, they do not vary
+    both = metric.vec(ma, nan=np.nan) - metric.vec(mb, nan=np.nan)
+    J = np.where(np.isfinite(both), metric.vec(mb) - metric.vec(ma), 0.0) / (ub - ua)
+    info = metric.dot(J, J)
+    proj = max(abs(metric.dot(J, dev)) for dev in seed_dev)
+    if info <= 0:
+        return float("inf")
+    s_u = math.sqrt(birge / info + (proj / info) ** 2)
+    return effect.from_u(u_best) * s_u if effect.log else s_u
+
+
+def response(f, metric, base_prof, base, pts, camera):
+    """The measured response J = d(model)/du of a cause already set, as metric's vector: a
+    measurement effect's from eq. (M1) on the base run (u +- h), a solver effect's from the two
+    runs that bracketed its fitted value (f["runs"]: (u, run dir, m_dot) each), seen through
+    today's camera; points where either run has no value carry no slope."""
+    e = EFFECTS[f["name"]]
+    if f["kind"] == "measurement":
+        h = 1e-3 * (e.u_bounds()[1] - e.u_bounds()[0])
+        mp, mm = (Model(sample(base_prof, pts, {**camera, f["name"]: e.from_u(f["u"] + s)}),
+                        base.m_dot) for s in (h, -h))
+        return (metric.vec(mp) - metric.vec(mm)) / (2 * h)
+    (ua, da, m_a), (ub, db, m_b) = f["runs"]
+    ma = Model(sample(profiles_of(da), pts, camera), m_a)
+    mb = Model(sample(profiles_of(db), pts, camera), m_b)
+    both = metric.vec(ma, nan=np.nan) - metric.vec(mb, nan=np.nan)
+    return np.where(np.isfinite(both), metric.vec(mb) - metric.vec(ma), 0.0) / (ub - ua)
