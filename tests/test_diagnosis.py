@@ -195,6 +195,39 @@ def test_points_hold_out_and_its_errors():
         fit.Points(_points(-0.2 * np.ones(20), 0.002), hold_out=[0.07])
 
 
+
+def test_held_out_lines_are_two_filter_lengths_from_the_fit():
+    """The hold-out rule on the shipped cases' lines: cylinder_small's 45, 50, 55 and 85 mm
+    with a 4 mm filter (min gap 8 mm) hold out 85 mm alone (50 mm lies 5 mm from two fit
+    lines); the DEM case's four lines 16 mm apart with a 6 mm filter hold out every second;
+    lines all within the gap hold out none (m_dot is held out instead)."""
+    def data(ys):
+        n = 4
+        return MeasuredData(meta={"mass_flux": 100.0}, columns={
+            "y": np.repeat(ys, n), "x": np.tile(np.linspace(-0.01, 0.01, n), len(ys)),
+            "vy": np.full(n * len(ys), -0.2)})
+    p = fit.Points(data([0.050, 0.055, 0.045, 0.085]), min_gap=0.008)
+    assert p.held_ys == [0.085] and p.gap == pytest.approx(0.030) and p.m_fit
+    p = fit.Points(data([0.165, 0.117, 0.101, 0.085]), min_gap=0.012)
+    assert sorted(p.held_ys) == [0.101, 0.165] and p.gap == pytest.approx(0.016)
+    p = fit.Points(data([0.045, 0.050, 0.055]), min_gap=0.008)
+    assert p.held_ys == [] and not p.m_fit and "m_dot held out" in p.rule
+
+
+def test_a_bin_the_model_leaves_empty_is_a_miss():
+    """Delta of the gain (eq. 13): 20 data bins, one below 5 % of the median speed (excluded,
+    counted); a model 10 % fast everywhere but empty (NaN) in 2 bins where the data flow: those
+    count as 100 % misses, so Delta = sqrt((17 * 0.1^2 + 2 * 1^2) / 19)."""
+    v = np.full(20, -0.2)
+    v[0] = -0.005                                   # below the floor
+    pts = fit.Points(_points(v, 0.002))
+    m = fit.Model(1.1 * pts.v, 100.0)
+    m.v[[5, 6]] = np.nan
+    d = fit.delta_detail(m, pts, np.ones(pts.v.size, bool))
+    assert d["n_missed"] == 2 and d["n_excluded"] == 1 and d["n_used"] == 19
+    assert d["delta"] == pytest.approx(np.sqrt((17 * 0.01 + 2) / 19), rel=1e-12)
+
+
 # ---------------------------------------------------------------- hidden effects, end to end
 # Synthetic data with one hidden effect each (or none), made with another particle seed than
 # the diagnosis' own runs (7 against the case's 1: the data's run-to-run noise is not the
@@ -266,10 +299,10 @@ def test_hidden_parameter_mis_set_is_found(hidden):
 
 def test_missing_physics_is_found_and_fitted(hidden):
     """Front/back wall friction mu_w = 0.3 hidden (the case has none: missing physics): the
-    diagnosis names side_wall_friction and fits mu_w to within 10 % (measured 0.279 +- 0.004
-    on the first try of this test's data: the stderr leaves out the run-to-run noise at the fit,
-    which here, at a third of the flux, is larger than the base's); Delta on the held-out
-    lines falls from ~180 % to below 12 % (measured 9.7 %: the noise at mu_w 0.3 is larger)."""
+    diagnosis names side_wall_friction and fits mu_w to within 10 % (a relative bound, not
+    3 stderr: at a third of the flux the flow is intermittent, and the run-to-run noise at
+    the fit is larger than the base's that the stderr counts); Delta on the held-out line
+    falls from ~180 % to below 12 % (the runs' own noise at mu_w 0.3 is ~10 %)."""
     rep = _diagnose(hidden, "side_wall_friction=0.3")
     print("\n", rep["cause"], rep["fitted"], rep["gain"])
     assert rep["cause"] == "side_wall_friction", rep["candidates"][:3]
@@ -337,7 +370,9 @@ def test_diagnose_command_writes_the_interface_files(hidden, tmp_path):
     rep = json.loads((d / "diagnosis.json").read_text())
     assert {"cause", "fitted", "gain", "candidates", "confounded_with"} <= set(rep)
     assert set(rep["gain"]) == {"delta_before", "delta_after", "held_out_delta_before",
-                                "held_out_delta_after"}
+                                "held_out_delta_after", "held_out_points"}
+    # the held-out line is two filter lengths (2 x 4 mm) from every fit line: 0.085 only
+    assert rep["data"]["held_out_lines"] == [0.085] and rep["data"]["held_out_gap"] >= 0.008
     assert rep["cause"] == "piv_scale" and "piv_scale" in rep["fitted"]
     assert [c["rank"] for c in rep["candidates"]] == list(range(1, len(rep["candidates"]) + 1))
     assert {c["kind"] for c in rep["candidates"]} == {"parameter", "physics", "measurement"}

@@ -12,10 +12,12 @@ read fempic.observe.measured files.
 
 The diagnosis, step by step (``diagnose``):
 
-1. The measured points: the lines of the data are split, every second line (by height, from
-   the second) held out; the fit uses the others and m_dot.  With one line only, m_dot is held
-   out instead.
-2. The noise (`Metric`): each point has the camera's error (the data's vy_err; 0 if absent)
+1. The measured points (`fit.Points`): lines closer than two correlation lengths of the
+   simulated field (2 max(projection.length, mesh.size)) form one group, and every second
+   group, by height from the second, is held out, so a held-out line is out of sample; the fit
+   uses the others and m_dot.  With one group, m_dot is held out instead.  The gain's Delta
+   counts a bin the model leaves empty where the data flow as a 100 % miss (`delta_detail`).
+2. The noise (`fit.Metric`): each point has the camera's error (the data's vy_err; 0 if absent)
    and the simulation's point noise s_sim (the relative rms difference of the base run and the
    base run with another seed, over sqrt 2); the simulation's flux level is one correlated
    mode known to s_level (the base run's batch-means error of m_dot, relative):
@@ -35,7 +37,7 @@ The diagnosis, step by step (``diagnose``):
    lowers chi^2 below the base case's by more than chi2.isf(0.01 / N, 1) (N candidates: the
    1 % level of the best of N one-parameter fits, Bonferroni), else the cause is "none";
    candidates within chi2.ppf(0.95, 1) = 3.84 of the best are ``confounded_with`` it.
-6. stderr of the fitted value (`_stderr`): from the local slope of the profile in q, and the
+6. stderr of the fitted value (`fit.stderr_of`): from the local slope of the profile in q, and the
    shift one run's own noise would cause, at the base and at the cause's fitted value (its
    best run re-seeded).
 7. The gain: Delta (eq. 13) of the base and of the cause's fitted model against all measured
@@ -59,9 +61,9 @@ from fempic.case import CaseError, apply_overrides
 from fempic.errors import RunFailed
 from fempic.study.effects import (EFFECTS, apply_effects, camera_sample, case_value,
                                   split_effects)
-from fempic.study.fit import (Metric, Model, Points, delta_of, interp_model, linear_fit,
-                              minimise_1d, nearest_line, profile_rows, profiles_of, response,
-                              sample, stderr_of)
+from fempic.study.fit import (Metric, Model, Points, delta_detail, delta_of, interp_model,
+                              linear_fit, minimise_1d, nearest_line, profile_rows, profiles_of,
+                              response, sample, stderr_of)
 from fempic.observe.measured import write_measured
 
 __all__ = ["apply_effects", "camera_sample", "compare", "diagnose", "diagnose_causes",
@@ -136,6 +138,12 @@ CAUSE_P = 0.01                  # a cause must beat chance at this level over al
 CONFOUND_CHI2 = 3.841           # scipy.stats.chi2.ppf(0.95, 1): indistinguishable from the best
 
 
+def correlation_length(case):
+    """The length over which the simulated field is correlated: the projection's filter
+    length, or the mesh size if that is larger (a lumped projection: one cell)."""
+    return max(float(case.projection.coeffs.get("length", 0.0) or 0.0), float(case.mesh.size))
+
+
 def solver_candidates(case, names=None):
     """{name: q0} of the parameter and physics effects that apply to the case (names: a subset)."""
     out = {}
@@ -155,9 +163,10 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     run_summary: how one case is run (default fempic.study.runner.runner(reuse=True), the first
     batch of runs then side by side in worker processes; a given run makes them one after the
     other); a run that fails is retried once with another seed, one that fails twice is in
-    ``failed_runs``; names: the candidates to try (default all that apply); refine: how many solver candidates are refined; max_runs: runs per refined
-    candidate beyond its probe; camera: measurement effects already set ({name: value}: every
-    run is seen through them); exclude: effect names not tried; base_dirs: the directories of
+    ``failed_runs``; names: the candidates to try (default all that apply); refine: how many
+    solver candidates are refined; max_runs: runs per refined candidate beyond its probe;
+    camera: measurement effects already set ({name: value}: every run is seen through them);
+    exclude: effect names not tried; base_dirs: the directories of
     the base run and its re-seed, when they exist elsewhere (``diagnose_causes``); free: the
     causes already set that every candidate may adjust along their measured responses
     (``_direction`` of the diagnosis that named them; Metric.with_free).  Returns the
@@ -177,7 +186,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         log = lambda s: None                # noqa: E731  (one rank reports)
     out = Path(out)
     runs_dir = Path(runs_dir) if runs_dir is not None else out / "runs"
-    pts = Points(measured, hold_out)
+    pts = Points(measured, hold_out, min_gap=2 * correlation_length(case))
     case = apply_overrides(case, {"observe.lines_y": sorted({round(y, 9) for y in pts.ys})})
     camera = dict(camera or {})
     cands = {n: q for n, q in solver_candidates(case, names).items() if n not in exclude}
@@ -196,11 +205,19 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
             if MPI.COMM_WORLD.rank == 0 else None):
         bd = base_dirs                  # the base and its re-seed exist: not run again
     jobs = [(case, Path(bd[0])), (reseed, Path(bd[1]))]
-    probes = {}
+    probes, invalid = {}, {}
     for n, q0 in cands.items():
         q1 = EFFECTS[n].probe(q0)
+        try:
+            c1 = apply_effects(case, {n: q1})
+        except CaseError as err:        # the case forbids the probe (e.g. eps_cp <= eps_init)
+            invalid[n] = f"probe {n} = {q1:.6g} is not a valid case: {err}"
+            continue
         probes[n] = q1
-        jobs.append((apply_effects(case, {n: q1}), runs_dir / f"{n}={q1:.6g}"))
+        jobs.append((c1, runs_dir / f"{n}={q1:.6g}"))
+    for n in invalid:
+        log(f"diagnose: candidate {n} dropped, {invalid[n]}")
+    cands = {n: q for n, q in cands.items() if n not in invalid}
     # earlier runs are reused; the others run as many at once as cores (serially launched)
     # or one after the other on all ranks (mpirun); a run failing twice drops its candidate
     sums = [MPI.COMM_WORLD.bcast(runs.cached(c, d) if MPI.COMM_WORLD.rank == 0 else None)
@@ -219,6 +236,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     keep = [k for k, n in enumerate(cands) if n not in failed]
     jobs, sums = jobs[:2] + [jobs[2 + k] for k in keep], sums[:2] + [sums[2 + k] for k in keep]
     cands = {n: q for n, q in cands.items() if n not in failed}
+    failed.update(invalid)
     profs = [profiles_of(d) for _, d in jobs]
     models = [Model(sample(pr, pts, camera), r["m_dot"]) for pr, r in zip(profs, sums)]
     base, reseed = models[0], models[1]
@@ -325,7 +343,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         lo_u, hi_u = e.u_bounds()
         u = float(np.clip(f["u"] + bj, lo_u, hi_u))
         s_u = math.sqrt(birge) * sj
-        adjust[f["name"]] = dict(value=e.from_u(u), u=u,
+        adjust[f["name"]] = dict(value=e.from_u(u), u=u, move_u=u - f["u"], stderr_u=s_u,
                                  stderr=e.from_u(u) * s_u if e.log else s_u)
     cand_out = []
     for rank, n in enumerate(ranked, 1):
@@ -348,8 +366,11 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     held = ~pts.fit
     gain = dict(delta_before=delta_of(base, pts, every), delta_after=delta_of(after, pts, every))
     if held.any():
-        gain.update(held_out_delta_before=delta_of(base, pts, held),
-                    held_out_delta_after=delta_of(after, pts, held))
+        hb, ha = delta_detail(base, pts, held), delta_detail(after, pts, held)
+        gain.update(held_out_delta_before=hb["delta"], held_out_delta_after=ha["delta"],
+                    held_out_points=dict(used=ha["n_used"], excluded=ha["n_excluded"],
+                                         missed_before=hb["n_missed"],
+                                         missed_after=ha["n_missed"]))
     elif pts.m_dot:                   # one line: m_dot is what the fit did not use
         gain.update(held_out_delta_before=abs(base.m_dot / pts.m_dot - 1),
                     held_out_delta_after=abs(after.m_dot / pts.m_dot - 1))
@@ -365,12 +386,16 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
                    else "none given (vy_err absent): the simulation's noise only",
                    birge=birge),
         data=dict(lines=pts.ys, held_out_lines=pts.held_ys, n_fit=n_fit,
-                  m_dot_measured=pts.m_dot, m_dot_in_fit=pts.m_fit),
+                  m_dot_measured=pts.m_dot, m_dot_in_fit=pts.m_fit, hold_out_rule=pts.rule,
+                  held_out_gap=pts.gap, correlation_length=correlation_length(case)),
         thresholds=dict(cause_chi2=cause_chi2, cause_p=CAUSE_P, confound_chi2=CONFOUND_CHI2))
     rep["_models"] = dict(base=base, after=after, pts=pts)      # for the plots; not written
     rep["adjusted"] = adjust
     rep["_next_base"], rep["_direction"] = next_base, direction      # for diagnose_causes
     return rep
+
+
+POLISH_RUNS = 3        # at most this many runs of the causes' values after the last is named
 
 
 def diagnose_causes(case, measured, out, max_causes=1, runs_dir=None, log=print, **kw):
@@ -379,49 +404,93 @@ def diagnose_causes(case, measured, out, max_causes=1, runs_dir=None, log=print,
     camera through which every run is seen); diagnose again, until the cause is "none" or
     `max_causes` causes are set.  In every later step the causes already set are free along
     their measured responses (Metric.with_free): each candidate is fitted together with small
-    moves of them, the base case too, so a new cause must explain what adjusting the old ones
+    moves of them, the base case too, so a new cause must explain what moving the old ones
     cannot, and the old ones are moved to where the new cause leaves them (``adjusted``).
-    A cause set is not tried again.  Runs of a step with solver causes set go to
+    A cause set is not tried again.  With max_causes > 1, once the last cause is set the values
+    are polished: while the base case's own fit moves a cause by more than its stderr, the
+    moves are applied and the case run again (at most POLISH_RUNS times, base and re-seed each:
+    Gauss-Newton steps on the measured responses, each checked by a run), so every value
+    reported is one a run has been made with.  Runs of a step with solver causes set go to
     runs_dir/after_<cause>=<value>[+...]; when the case of the next step is the cause's best
     run (no earlier cause moved), that run and its re-seed are its base.
 
     Returns the first step's diagnosis.json dict (``cause`` is the first cause) with
-    ``causes`` (per cause: step named, name, kind, key, value (final), value_named, stderr,
-    confounded_with, the step's gain and its top candidates), ``stopped`` ("none": the last
-    step named no cause; "max_causes") and ``gain_all`` (Delta of the case as given and with
-    every cause set: the last step's base run when it stopped at "none")."""
+    ``causes`` (per cause: step named, name, kind, key, value (final), value_named, stderr (for
+    a cause moved after it was named: sqrt(s^2 + (value - value_named)^2), s the larger of its
+    own stderr and its joint fit's), confounded_with, the step's gain and its top
+    candidates), ``stopped`` ("none": a step named no cause; "max_causes"), ``polish_runs``
+    and ``gain_all`` (Delta of the case as given and of the last run, every cause set at its
+    final value)."""
     if not isinstance(max_causes, int) or max_causes < 1:
         raise CaseError(f"--max-causes {max_causes!r}: must be a whole number >= 1")
     runs_dir = Path(runs_dir) if runs_dir is not None else Path(out) / "runs"
-    camera, solver, free, steps, base_dirs = {}, {}, [], [], None
-    named, step_runs = {}, runs_dir
-    while True:
-        rep = diagnose(apply_effects(case, solver), measured, out, runs_dir=step_runs, log=log,
-                       camera=camera, exclude=(*camera, *solver), base_dirs=base_dirs,
-                       free=free, **kw)
+    camera, solver, free, steps = {}, {}, [], []
+    named, state = {}, dict(base_dirs=None, runs=runs_dir)
+
+    def step(**extra):
+        rep = diagnose(apply_effects(case, solver), measured, out, runs_dir=state["runs"],
+                       log=log, camera=camera, exclude=(*camera, *solver),
+                       base_dirs=state["base_dirs"], free=free, **{**kw, **extra})
         steps.append(rep)
-        c = rep["cause"]
-        if c == "none" or len(steps) == max_causes:
-            break
+        return rep
+
+    def apply(moves, cause=None):
+        """Set the moves of the causes already set, and the new cause; where the runs go."""
         moved = False
-        for n, a in rep["adjusted"].items():          # the earlier causes, moved with c
+        for n, a in moves.items():
             (camera if EFFECTS[n].kind == "measurement" else solver)[n] = a["value"]
             moved |= EFFECTS[n].kind != "measurement"
             next(f for f in free if f["name"] == n)["u"] = a["u"]
-            named[n]["stderr"] = max(named[n]["stderr"], a["stderr"])
-        value = rep["fitted"][c]["value"]
-        named[c] = dict(step=len(steps), value_named=value, stderr=rep["fitted"][c]["stderr"])
-        free.append(rep["_direction"])
-        log(f"diagnose: cause {len(steps)} is {c} = {value:.6g}; set, and diagnosed again")
-        if EFFECTS[c].kind == "measurement":
-            camera[c] = value           # the solver's runs are the same, seen through it
-            base_dirs = base_dirs if not moved else None
-        else:
-            solver[c] = value
-            base_dirs = None if moved else rep["_next_base"]
+            # the value's dependence on the other causes is part of its error: the move from
+            # where it was named, with the larger of its own and its joint fit's stderr
+            nm = named[n]
+            nm["stat"] = max(nm["stat"], a["stderr"])
+            nm["stderr"] = math.hypot(nm["stat"], a["value"] - nm["value_named"])
+        if cause is not None:
+            rep = steps[-1]
+            v = rep["fitted"][cause]
+            named[cause] = dict(step=len(steps), value_named=v["value"], stderr=v["stderr"],
+                                stat=v["stderr"])
+            free.append(rep["_direction"])
+            if EFFECTS[cause].kind == "measurement":
+                camera[cause] = v["value"]      # the solver's runs are the same, seen through it
+            else:
+                solver[cause] = v["value"]
+                state["base_dirs"] = None if moved else rep["_next_base"]
+                moved = False
+        if moved:
+            state["base_dirs"] = None
         if solver:
-            step_runs = runs_dir / ("after_" + "+".join(f"{n}={v:.6g}"
-                                                        for n, v in solver.items()))
+            state["runs"] = runs_dir / ("after_" + "+".join(f"{n}={v:.6g}"
+                                                            for n, v in solver.items()))
+
+    stopped = "max_causes"
+    while True:
+        rep = step()
+        c = rep["cause"]
+        if c == "none":
+            stopped = "none"
+            break
+        log(f"diagnose: cause {len(named) + 1} is {c} = {rep['fitted'][c]['value']:.6g}; set")
+        apply(rep["adjusted"], c)
+        if len(named) == max_causes:
+            break
+    polish = 0
+    if max_causes > 1 and named:
+        # the last step fitted the values with a candidate (or none) they now run without
+        if stopped == "max_causes":
+            rep = step(names=[])
+            polish += 1
+        while polish < POLISH_RUNS:
+            moves = {n: a for n, a in steps[-1]["adjusted"].items()
+                     if abs(a["move_u"]) > a["stderr_u"]}
+            if not moves:
+                break
+            log("diagnose: polishing " + ", ".join(f"{n} -> {a['value']:.6g}"
+                                                   for n, a in moves.items()))
+            apply(moves)
+            step(names=[])
+            polish += 1
     causes = []
     for n, v in {**solver, **camera}.items():
         r = steps[named[n]["step"] - 1]
@@ -431,27 +500,19 @@ def diagnose_causes(case, measured, out, max_causes=1, runs_dir=None, log=print,
                            stderr=named[n]["stderr"], confounded_with=r["confounded_with"],
                            gain=r["gain"], top=[dict(name=x["name"], score=x["score"])
                                                 for x in r["candidates"][:3]]))
-    last = steps[-1]
-    if last["cause"] != "none":         # stopped at max_causes: the last cause with them
-        v = last["fitted"][last["cause"]]
-        cand = next(x for x in last["candidates"] if x["name"] == last["cause"])
-        causes.append(dict(step=len(steps), name=last["cause"], kind=cand["kind"],
-                           key=cand["key"], value=v["value"], value_named=v["value"],
-                           stderr=v["stderr"], confounded_with=last["confounded_with"],
-                           gain=last["gain"], top=[dict(name=x["name"], score=x["score"])
-                                                   for x in last["candidates"][:3]]))
     causes.sort(key=lambda c: c["step"])
-    first = steps[0]
+    first, last = steps[0], steps[-1]
     pts = first["_models"]["pts"]
     base, after = first["_models"]["base"], last["_models"]["after"]
     every, held = np.ones_like(pts.fit), ~pts.fit
-    gain_all = dict(delta_before=delta_of(base, pts, every), delta_after=delta_of(after, pts, every))
+    gain_all = dict(delta_before=delta_of(base, pts, every),
+                    delta_after=delta_of(after, pts, every))
     if held.any():
         gain_all.update(held_out_delta_before=delta_of(base, pts, held),
                         held_out_delta_after=delta_of(after, pts, held))
     out_rep = {k: v for k, v in first.items() if not k.startswith("_")}
-    out_rep.update(causes=causes, gain_all=gain_all, max_causes=max_causes,
-                   stopped="none" if last["cause"] == "none" else "max_causes",
+    out_rep.update(causes=causes, gain_all=gain_all, max_causes=max_causes, stopped=stopped,
+                   polish_runs=polish,
                    failed_runs={k: v for r in steps for k, v in r["failed_runs"].items()})
     out_rep["_models"] = dict(base=base, after=after, pts=pts)
     return out_rep
@@ -473,7 +534,12 @@ def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed, cam
         if near < 0.03 * (hi_u - lo_u):
             break
         q = e.from_u(u)
-        c = apply_effects(case, {n: q})
+        try:
+            c = apply_effects(case, {n: q})
+        except CaseError as err:        # the minimum lies where the case is not valid
+            log(f"diagnose: refining {n} stopped, {n} = {q:.6g} is not a valid case")
+            failed[f"{n}={q:.6g}"] = f"not a valid case: {err}"
+            break
         d = runs_dir / f"{n}={q:.6g}"
         log(f"diagnose: refining {n} at {q:.6g}")
         try:
@@ -517,8 +583,17 @@ def report_md(rep, case_path):
     lines += ["", "| | Delta (eq. 13), all points | held-out |", "|---|---|---|",
               f"| case as given | {g['delta_before']:.3f} | {hb:.3f} |",
               f"| with the cause fitted | {g['delta_after']:.3f} | {ha:.3f} |",
-              "", f"Held-out lines (not used by the fit): {rep['data']['held_out_lines']}; "
-              f"m_dot in the fit: {rep['data']['m_dot_in_fit']}.  Noise: simulation "
+              "", f"Held-out lines (not used by the fit): {rep['data']['held_out_lines']} "
+              f"({rep['data']['hold_out_rule']}"
+              + (f"; {rep['data']['held_out_gap'] * 1e3:.1f} mm from the nearest fit line"
+                 if rep['data']['held_out_gap'] is not None else "") + "); "
+              + (f"held-out points used {g['held_out_points']['used']}, excluded (below 5 % of "
+                 f"the median speed) {g['held_out_points']['excluded']}, empty in the model "
+                 f"where the data flow (counted as 100 % misses) "
+                 f"{g['held_out_points']['missed_before']} as given, "
+                 f"{g['held_out_points']['missed_after']} fitted; "
+                 if "held_out_points" in g else "")
+              + f"m_dot in the fit: {rep['data']['m_dot_in_fit']}.  Noise: simulation "
               f"{rep['noise']['s_sim']:.3g} (relative), camera: {rep['noise']['camera']}.", "",
               "| rank | candidate | kind | fitted | chi^2/dof | Delta | refined by runs |",
               "|---|---|---|---|---|---|---|"]

@@ -14,8 +14,9 @@ import numpy as np
 from fempic.observe import observables as obs
 from fempic.study.effects import EFFECTS, camera_view
 
-__all__ = ["Metric", "Model", "Points", "delta_of", "interp_model", "linear_fit", "minimise_1d",
-           "nearest_line", "profile_rows", "profiles_of", "response", "sample", "stderr_of"]
+__all__ = ["Metric", "Model", "Points", "delta_detail", "delta_of", "interp_model", "linear_fit",
+           "minimise_1d", "nearest_line", "profile_rows", "profiles_of", "response", "sample",
+           "stderr_of"]
 
 
 def nearest_line(ys, y):
@@ -39,9 +40,16 @@ def profile_rows(out):
 class Points:
     """The measured points of a diagnosis, flattened: y, x, v (vy), err (the camera's vy_err,
     0 if the data have none), line (index of the point's line), fit (bool: used by the fit);
-    m_dot, m_dot_err and m_fit (whether m_dot is in the fit)."""
+    m_dot, m_dot_err and m_fit (whether m_dot is in the fit).
 
-    def __init__(self, measured, hold_out=None):
+    Which lines are held out (`hold_out` heights, else the rule): lines closer than `min_gap`
+    to each other form one group (the simulation's field is correlated over its filter length,
+    so such lines are nearly the same data); every second group, by height from the second, is
+    held out, so each held-out line is at least min_gap from every fit line.  With one group,
+    no line is held out and m_dot is what the fit does not use.  ``rule`` says which applied,
+    ``gap`` is the smallest distance of a held-out line from a fit line (None if none)."""
+
+    def __init__(self, measured, hold_out=None, min_gap=0.0):
         # points without a velocity (PIVlab's NaN vectors) carry no information: left out
         lines = [(y, {k: v[np.isfinite(c["vy"])] for k, v in c.items()})
                  for y, c in measured.lines()]
@@ -50,7 +58,17 @@ class Points:
             raise ValueError("the measured data have no points")
         ys = [y for y, _ in lines]
         if hold_out is None:
-            hold = set(range(1, len(ys), 2))
+            order = np.argsort(ys)
+            groups = [[int(order[0])]]
+            for i in order[1:]:
+                if ys[i] - ys[groups[-1][-1]] < min_gap:
+                    groups[-1].append(int(i))
+                else:
+                    groups.append([int(i)])
+            hold = {i for g in groups[1::2] for i in g}
+            self.rule = (f"every second group of lines closer than {min_gap:g} m held out"
+                         if len(groups) > 1 else
+                         f"the lines are one group (closer than {min_gap:g} m): m_dot held out")
         else:
             hold = {int(np.argmin([abs(y - h) for y in ys])) for h in hold_out}
             bad = [h for h in hold_out if min(abs(y - h) for y in ys) > 1e-6]
@@ -59,6 +77,9 @@ class Points:
             if len(hold) == len(ys):
                 raise ValueError(f"--hold-out {list(hold_out)}: every line held out; the fit "
                                  "needs at least one")
+            self.rule = "--hold-out"
+        fit_ys = [ys[i] for i in range(len(ys)) if i not in hold]
+        self.gap = (min(abs(ys[i] - y) for i in hold for y in fit_ys) if hold else None)
         cat = lambda name, fill=np.nan: np.concatenate(
             [c[name] if name in c else np.full(c["x"].size, fill) for _, c in lines])
         self.y, self.x, self.v = cat("y"), cat("x"), cat("vy")
@@ -180,8 +201,23 @@ class Metric:
         return self.dot(r, r)
 
 
+def delta_detail(model, pts, mask, floor=0.05):
+    """Delta (eq. 13) of the model at the points `mask`, with a point where the model has no
+    value (a bin it leaves empty) but the data have flow (|v| above `floor` times the median
+    |v|) counted as a miss, a 100 % deviation, not left out; points below the floor are
+    excluded, as in eq. 13's use (fempic.observe.observables.delta).  Returns delta, n_used,
+    n_excluded (below the floor) and n_missed (of the used)."""
+    v_ref = pts.v[mask]
+    v = np.asarray(model.v[mask], float)
+    scale = np.median(np.abs(v_ref)) if v_ref.size else 0.0
+    missed = ~np.isfinite(v) & (np.abs(v_ref) > floor * scale)
+    d = obs.delta(np.where(missed, 0.0, v), v_ref, floor=floor, v_scale=scale)
+    return dict(d, n_missed=int(missed.sum()))
+
+
 def delta_of(model, pts, mask):
-    return obs.delta(model.v[mask], pts.v[mask])["delta"]
+    """delta_detail's Delta alone."""
+    return delta_detail(model, pts, mask)["delta"]
 
 
 def linear_fit(m0, m1, metric):
