@@ -539,30 +539,38 @@ class CoulombPlastic(PlasticALG2):
 # ----------------------------------------------------------------------------------------------
 
 @njit(cache=True)
+def dev_strain(u, vdofs, A, c, G, D):
+    """D = dev sym grad u in cell c (P1 velocity u: grad u = sum_k u_k (x) grad l_k, constant
+    in c, A[c, k] = grad l_k); G is scratch for grad u (both gd x gd)."""
+    gd = u.shape[1]
+    nv = vdofs.shape[1]
+    for i in range(gd):
+        for j in range(gd):
+            s = 0.0
+            for k in range(nv):
+                s += u[vdofs[c, k], i] * A[c, k, j]
+            G[i, j] = s
+    tr = 0.0
+    for i in range(gd):
+        tr += G[i, i]
+    for i in range(gd):
+        for j in range(gd):
+            D[i, j] = 0.5 * (G[i, j] + G[j, i])
+        D[i, i] -= tr / gd
+
+
+@njit(cache=True)
 def _shrink_cells(u, vdofs, dg, dgs, A, vol, tau, gamma, lam, r, n_own):
     """Per owned cell c (P1 velocity u: grad u = sum_k u_k (x) grad l_k, constant in c):
     D = dev sym grad u; xi = D + lambda / r; gamma = max(0, 1 - tau_y / (r |xi|)) xi;
     lambda += r (D - gamma), |A| = sqrt(2 A:A).  Returns the integrals of |D|^2, |D - gamma|^2
     and |gamma - gamma_old|^2 over the owned cells."""
     gd = u.shape[1]
-    nv = vdofs.shape[1]
     G = np.empty((gd, gd))
     D = np.empty((gd, gd))
     sD = sres = sch = 0.0
     for c in range(n_own):
-        for i in range(gd):
-            for j in range(gd):
-                s = 0.0
-                for k in range(nv):
-                    s += u[vdofs[c, k], i] * A[c, k, j]
-                G[i, j] = s
-        tr = 0.0
-        for i in range(gd):
-            tr += G[i, i]
-        for i in range(gd):
-            for j in range(gd):
-                D[i, j] = 0.5 * (G[i, j] + G[j, i])
-            D[i, i] -= tr / gd
+        dev_strain(u, vdofs, A, c, G, D)
         q = dg[c]
         xi2 = 0.0
         for i in range(gd):

@@ -45,7 +45,7 @@ from numba import njit
 
 from fempic.errors import CaseError
 from fempic.fem import compat
-from fempic.models.frictional import FRICTIONAL, PlasticALG2
+from fempic.models.frictional import FRICTIONAL, PlasticALG2, dev_strain
 from fempic.registry import Coefficient
 
 __all__ = ["MuIRheology", "mu_of_I"]
@@ -123,24 +123,13 @@ class MuIRheology(PlasticALG2):
 def _cell_rate(u, vdofs, A, c):
     """|dev D(u)| = sqrt(2 dev D : dev D) in cell c (P1 velocity: grad u constant there)."""
     gd = u.shape[1]
-    nv = vdofs.shape[1]
     G = np.empty((gd, gd))
-    for i in range(gd):
-        for j in range(gd):
-            s = 0.0
-            for k in range(nv):
-                s += u[vdofs[c, k], i] * A[c, k, j]
-            G[i, j] = s
-    tr = 0.0
-    for i in range(gd):
-        tr += G[i, i]
+    D = np.empty((gd, gd))
+    dev_strain(u, vdofs, A, c, G, D)
     d2 = 0.0
     for i in range(gd):
         for j in range(gd):
-            x = 0.5 * (G[i, j] + G[j, i])
-            if i == j:
-                x -= tr / gd
-            d2 += x * x
+            d2 += D[i, j] * D[i, j]
     return np.sqrt(2.0 * d2)
 
 

@@ -1,0 +1,115 @@
+"""The diagnosis' error rates, measured: false alarms on data with no effect, detections and
+the stderr's coverage on data with one, each over many independent data sets.
+
+Every data set is a run of the tiny case of tests/test_diagnosis.py (`cylinder_small.toml`,
+0.1 s, last 0.05 s, 4 mm cells) with its own particle seed (1000 + i; the diagnosis' own runs
+use the case's seed 1), sampled like the camera with 2 % noise from its own noise seed.  Null
+data sets have no effect; each effect's data sets alternate between two truths on either side
+of the case value where the effect has two sides (p_s 10 and 300 Pa against the case's 100;
+piv_scale 0.85 and 1.15 against 1), and two strengths of a missing physics term (mu_w 0.15 and
+0.3; 0 is its lower bound).  Each is diagnosed with every candidate that applies (12),
+`--refine 2 --max-runs 2`, one runs directory for all (base, re-seed and probes made once).
+
+    python benchmarks/diagnosis_calibration.py [--null 20] [--per-effect 10] [--out DIR]
+
+Reports the false-alarm rate (null data sets given a cause), the detection rate (the effect
+named), the coverage (truth within 2 stderr of the fitted value, over the detections) and the
+Wilson 95 % interval of each; the markdown table, then one JSON object on the last line.  About
+40 min on 2 cores with the defaults.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+TINY = ["time.end=0.1", "time.sample_window=0.05", "mesh.size=0.004"]
+EFFECTS = {"p_s": (10.0, 300.0), "side_wall_friction": (0.15, 0.3), "piv_scale": (0.85, 1.15)}
+
+
+def wilson(k, n, z=1.96):
+    """The Wilson score interval of a rate k / n (95 %)."""
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = k / n
+    c = (p + z * z / (2 * n)) / (1 + z * z / n)
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+def main(argv=None):
+    from fempic.case import apply_overrides, load_case
+    from fempic.observe.measured import MeasuredData
+    from fempic.study import diagnosis, runner
+    from fempic.study.effects import split_effects
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--null", type=int, default=20, help="data sets with no effect")
+    ap.add_argument("--per-effect", type=int, default=10, help="data sets per effect")
+    ap.add_argument("--out", type=Path, default=Path("results/diagnosis_calibration"))
+    args = ap.parse_args(argv)
+    t0 = time.time()
+    case = load_case("demos/cases/cylinder_small.toml", TINY)
+    sets = [("none", None, {})] * args.null
+    for name, truths in EFFECTS.items():
+        sets += [(name, truths[i % 2], {name: truths[i % 2]}) for i in range(args.per_effect)]
+    jobs = [(diagnosis.apply_effects(apply_overrides(case, {"particles.seed": 1000 + i}),
+                                     split_effects(eff)[0]), args.out / "truth" / f"{i:03d}")
+            for i, (_, _, eff) in enumerate(sets)]
+    truths = runner.run_many(jobs, log=print)
+    rows = []
+    for i, ((name, q, eff), r) in enumerate(zip(sets, truths)):
+        cols, meta = diagnosis.camera_sample(
+            diagnosis.profile_rows(Path(r["run_dir"])), r["m_dot"], 0.02,
+            np.random.default_rng(5000 + i), camera=split_effects(eff)[1])
+        rep = diagnosis.diagnose(case, MeasuredData(meta=meta, columns=cols),
+                                 args.out / "diag" / f"{i:03d}", refine=2, max_runs=2,
+                                 runs_dir=args.out / "runs", log=lambda s: None)
+        f = rep["fitted"].get(rep["cause"], {})
+        row = dict(i=i, effect=name, truth=q, cause=rep["cause"], value=f.get("value"),
+                   stderr=f.get("stderr"), confounded_with=rep["confounded_with"],
+                   held_out_before=rep["gain"].get("held_out_delta_before"),
+                   held_out_after=rep["gain"].get("held_out_delta_after"))
+        row["covered"] = (None if name == "none" or rep["cause"] != name else
+                          bool(abs(row["value"] - q) <= 2 * row["stderr"]))
+        rows.append(row)
+        print(f"{i:3d} {name:20s} truth {q!s:6s} -> {rep['cause']} {row['value']} "
+              f"+- {row['stderr']}", flush=True)
+    out = {}
+    null = [r for r in rows if r["effect"] == "none"]
+    k = sum(r["cause"] != "none" for r in null)
+    out["false_alarm"] = dict(k=k, n=len(null), rate=k / max(1, len(null)),
+                              ci95=wilson(k, len(null)),
+                              causes=sorted({r["cause"] for r in null} - {"none"}))
+    for name in EFFECTS:
+        rs = [r for r in rows if r["effect"] == name]
+        det = [r for r in rs if r["cause"] == name]
+        cov = [r for r in det if r["covered"]]
+        out[name] = dict(n=len(rs), detected=len(det), detection=len(det) / max(1, len(rs)),
+                         detection_ci95=wilson(len(det), len(rs)), covered=len(cov),
+                         coverage=len(cov) / max(1, len(det)),
+                         coverage_ci95=wilson(len(cov), len(det)),
+                         other_causes=sorted({r["cause"] for r in rs} - {name}),
+                         by_truth={str(q): [r["value"] for r in det if r["truth"] == q]
+                                   for q in EFFECTS[name]})
+    fa = out["false_alarm"]
+    print("\n| data sets | what | rate | 95 % interval | goal |\n|---|---|---|---|---|")
+    print(f"| {fa['n']} with no effect | false alarms {fa['k']} | {fa['rate']:.2f} | "
+          f"{fa['ci95'][0]:.2f}-{fa['ci95'][1]:.2f} | <= 0.05 |")
+    for name in EFFECTS:
+        e = out[name]
+        print(f"| {e['n']} with {name} {EFFECTS[name]} | detected {e['detected']} | "
+              f"{e['detection']:.2f} | {e['detection_ci95'][0]:.2f}-"
+              f"{e['detection_ci95'][1]:.2f} | >= 0.90 |")
+        print(f"| | truth within 2 stderr {e['covered']} of {e['detected']} | "
+              f"{e['coverage']:.2f} | {e['coverage_ci95'][0]:.2f}-{e['coverage_ci95'][1]:.2f} "
+              f"| >= 0.85 |")
+    print(json.dumps({"benchmark": "diagnosis_calibration", "case": "cylinder_small",
+                      "tiny": TINY, "wall_s": time.time() - t0, "rates": out, "rows": rows}))
+
+
+if __name__ == "__main__":
+    main()
