@@ -59,7 +59,10 @@ def main(argv=None):
     jobs = [(diagnosis.apply_effects(apply_overrides(case, {"particles.seed": 1000 + i}),
                                      split_effects(eff)[0]), args.out / "truth" / f"{i:03d}")
             for i, (_, _, eff) in enumerate(sets)]
-    truths = runner.run_many(jobs, log=print)
+    truths = [runner.cached(c, d) for c, d in jobs]        # an earlier call's runs are kept
+    todo = [k for k, r in enumerate(truths) if r is None]
+    for k, r in zip(todo, runner.run_many([jobs[k] for k in todo], log=print)):
+        truths[k] = r
     rows = []
     for i, ((name, q, eff), r) in enumerate(zip(sets, truths)):
         cols, meta = diagnosis.camera_sample(
@@ -72,7 +75,8 @@ def main(argv=None):
         row = dict(i=i, effect=name, truth=q, cause=rep["cause"], value=f.get("value"),
                    stderr=f.get("stderr"), confounded_with=rep["confounded_with"],
                    held_out_before=rep["gain"].get("held_out_delta_before"),
-                   held_out_after=rep["gain"].get("held_out_delta_after"))
+                   held_out_after=rep["gain"].get("held_out_delta_after"),
+                   failed_runs=sorted(rep["failed_runs"]))
         row["covered"] = (None if name == "none" or rep["cause"] != name else
                           bool(abs(row["value"] - q) <= 2 * row["stderr"]))
         rows.append(row)

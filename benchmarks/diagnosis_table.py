@@ -3,10 +3,11 @@ none, or two together), diagnosed on the tiny case as tests/test_diagnosis.py do
 
 Data: `demos/cases/cylinder_small.toml` at 0.1 s (last 0.05 s averaged, 4 mm cells), particle
 seed 7 (the diagnosis' own runs use the case's seed 1), each run sampled like the camera with
-2 % relative noise (noise seed 5; the two-effect row: the p_s = 10 run seen through
-piv_scale = 0.9, noise seed 6).  Diagnosis: every candidate that applies, `--refine 2
---max-runs 2`, one runs directory shared by all rows; the two-effect row with `--max-causes 3`
-and the candidates of its test.  About 15 min on 2 cores.
+2 % relative noise (noise seed 5; the two-effect rows: the mu_w = 0.3 run seen through a
+camera offset by 2 mm, and the p_s = 10 run through piv_scale = 0.9, noise seed 6).
+Diagnosis: every candidate that applies, `--refine 2 --max-runs 2`, one runs directory shared
+by all rows; the two-effect rows with `--max-causes 3` and the candidates of the test.  About
+15 min on 2 cores.
 
     python benchmarks/diagnosis_table.py [--out DIR] [--rows NAME,...]
 
@@ -26,7 +27,9 @@ ROWS = {"none": {}, "p_s=10": {"p_s": 10.0}, "eps_cp=0.64": {"eps_cp": 0.64},
         "frictional_stress=20": {"frictional_stress": 20.0},
         "piv_scale=0.85": {"piv_scale": 0.85}, "piv_offset=0.002": {"piv_offset": 0.002},
         "piv_window=0.006": {"piv_window": 0.006}}
-TWO = ("p_s=10+piv_scale=0.9", "p_s=10", {"piv_scale": 0.9})
+TWO = {"side_wall_friction=0.3+piv_offset=0.002": ("side_wall_friction=0.3",
+                                                   {"piv_offset": 0.002}),
+       "p_s=10+piv_scale=0.9": ("p_s=10", {"piv_scale": 0.9})}
 TWO_NAMES = ["p_s", "eps_cp", "beta", "r_t", "side_wall_friction", "piv_scale", "piv_offset",
              "piv_window"]
 
@@ -38,18 +41,17 @@ def main(argv=None):
     from fempic.study.effects import split_effects
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("results/diagnosis_table"))
-    ap.add_argument("--rows", default=",".join([*ROWS, TWO[0]]))
+    ap.add_argument("--rows", default=",".join([*ROWS, *TWO]))
     args = ap.parse_args(argv)
     rows = args.rows.split(",")
     case = load_case("demos/cases/cylinder_small.toml", TINY)
     truth = apply_overrides(case, {"particles.seed": 7})
-    need = {r for r in rows if r in ROWS} | ({TWO[1]} if TWO[0] in rows else set())
+    need = {r for r in rows if r in ROWS} | {TWO[r][0] for r in rows if r in TWO}
     jobs = [(diagnosis.apply_effects(truth, ROWS[n]), args.out / "truth" / n) for n in need]
     done = dict(zip(need, runner.run_many(jobs, log=print)))
     data = {}
     for n in rows:
-        src, cam, rng = ((TWO[1], TWO[2], 6) if n == TWO[0] else
-                         (n, split_effects(ROWS[n])[1], 5))
+        src, cam, rng = ((*TWO[n], 6) if n in TWO else (n, split_effects(ROWS[n])[1], 5))
         r = done[src]
         cols, meta = diagnosis.camera_sample(diagnosis.profile_rows(Path(r["run_dir"])),
                                              r["m_dot"], 0.02, np.random.default_rng(rng),
@@ -57,7 +59,7 @@ def main(argv=None):
         data[n] = MeasuredData(meta=meta, columns=cols)
     out, lines = {}, []
     for n in rows:
-        two = n == TWO[0]
+        two = n in TWO
         rep = diagnosis.diagnose_causes(case, data[n], args.out / n, max_causes=3 if two else 1,
                                         names=TWO_NAMES if two else None, refine=2,
                                         max_runs=2, runs_dir=args.out / "runs", log=print)

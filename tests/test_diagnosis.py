@@ -234,7 +234,7 @@ def test_a_bin_the_model_leaves_empty_is_a_miss():
 # model's), 2 % camera noise; the diagnosis is not told which effect, nor its kind, and tries
 # every candidate that applies (12).  Tiny case: 0.1 s, last 0.05 s, 4 mm cells (~14 s a run);
 # all diagnoses share one runs directory, so the base, re-seed and probe runs are made once.
-# Two effects hidden together: the p_s = 10 run seen through a camera with piv_scale = 0.9
+# Two effects hidden together: the mu_w = 0.3 run seen through a camera offset by 2 mm
 # (another noise draw).
 
 TINY_DIAG = ["time.end=0.1", "time.sample_window=0.05", "mesh.size=0.004"]
@@ -259,11 +259,12 @@ def hidden(tmp_path_factory):
         cols, meta = diagnosis.camera_sample(rows, r["m_dot"], 0.02, np.random.default_rng(5),
                                              camera=split_effects(eff)[1])
         data[name] = MeasuredData(meta=meta, columns=cols)
-        if name == "p_s=10":
+        if name == "side_wall_friction=0.3":
             cols, meta = diagnosis.camera_sample(rows, r["m_dot"], 0.02,
                                                  np.random.default_rng(6),
-                                                 camera={"piv_scale": 0.9})
-            data["p_s=10+piv_scale=0.9"] = MeasuredData(meta=meta, columns=cols)
+                                                 camera={"piv_offset": 0.002})
+            data["side_wall_friction=0.3+piv_offset=0.002"] = MeasuredData(meta=meta,
+                                                                           columns=cols)
     return case, data, out
 
 
@@ -326,31 +327,33 @@ def test_measurement_effect_is_found_without_a_run(hidden):
 
 
 def test_two_hidden_effects_are_named_one_after_the_other(hidden):
-    """p_s = 10 (a parameter) and piv_scale = 0.9 (a measurement effect) hidden together; the
-    diagnosis with max_causes = 3 sets each cause it names and diagnoses again, the causes
-    already set free along their responses: it names both (in either order), each within 3
-    stderr of its truth (or the single-effect tests' tolerances: 30 % for p_s, 2 % for
-    piv_scale), then stops at "none"; with both set the held-out Delta is at the data's noise
-    (2 % camera noise and ~1 % seed noise: below 4 %), while the first cause alone leaves more
-    than that.  Candidates: the ones that move the flux level as these two do (p_s, eps_cp,
-    beta, r_t, side_wall_friction; a greedy one-cause-at-a-time search named beta as a second
-    cause of these data) and the camera's three; the other four only cost runs here."""
+    """Front/back-wall friction mu_w = 0.3 (missing physics) and a camera offset of 2 mm (a
+    measurement effect) hidden together; the diagnosis with max_causes = 3 sets each cause it
+    names and diagnoses again, the causes already set free along their responses: it names
+    both (in either order), each within 3 stderr of its truth or the single-effect tests'
+    tolerance (10 % for mu_w; for the offset a tenth of a 4 mm cell), then stops at "none";
+    the second cause lowers the held-out Delta further, and with both set it is below the
+    single-effect test's 12 % (the runs' own noise at mu_w 0.3 is ~10 %).  Candidates: the
+    ones that move the flux level or the profile's shape (p_s, eps_cp, beta, r_t,
+    side_wall_friction) and the camera's three; the other four only cost runs here."""
     case, data, out = hidden
     names = ["p_s", "eps_cp", "beta", "r_t", "side_wall_friction", "piv_scale", "piv_offset",
              "piv_window"]
-    rep = diagnosis.diagnose_causes(case, data["p_s=10+piv_scale=0.9"], out / "two",
-                                    max_causes=3, names=names, refine=2, max_runs=2,
-                                    runs_dir=out / "runs", log=lambda s: None)
+    rep = diagnosis.diagnose_causes(case, data["side_wall_friction=0.3+piv_offset=0.002"],
+                                    out / "two", max_causes=3, names=names, refine=2,
+                                    max_runs=2, runs_dir=out / "runs", log=lambda s: None)
     named = {c["name"]: c for c in rep["causes"]}
     print("\n", [(c["name"], c["value"], c["stderr"], c["gain"]) for c in rep["causes"]],
           rep["gain_all"])
-    assert set(named) == {"p_s", "piv_scale"} and rep["stopped"] == "none", rep["causes"]
+    assert set(named) == {"side_wall_friction", "piv_offset"} and rep["stopped"] == "none", \
+        rep["causes"]
     assert rep["cause"] == rep["causes"][0]["name"]
-    for name, truth, tol in (("p_s", 10.0, 3.0), ("piv_scale", 0.9, 0.018)):
+    for name, truth, tol in (("side_wall_friction", 0.3, 0.03), ("piv_offset", 0.002, 0.0004)):
         c = named[name]
         assert abs(c["value"] - truth) < max(3 * c["stderr"], tol), c
-    assert rep["gain_all"]["held_out_delta_after"] < 0.04
-    assert rep["causes"][0]["gain"]["held_out_delta_after"] > 0.04
+    second = rep["causes"][1]["gain"]
+    assert second["held_out_delta_after"] < second["held_out_delta_before"]
+    assert rep["gain_all"]["held_out_delta_after"] < 0.12
     assert "Causes, one after the other" in diagnosis.report_md(rep, "case.toml")
 
 
@@ -413,6 +416,40 @@ def test_a_candidate_whose_runs_fail_is_dropped_and_reported(hidden, tmp_path):
     names = [c["name"] for c in rep["candidates"]]
     assert "p_s" not in names and "eps_cp" in names
     assert "- p_s: " in diagnosis.report_md(rep, "case.toml")
+
+
+def test_a_refining_run_that_fails_ends_the_refinement(hidden, tmp_path):
+    """p_s = 10 hidden, p_s the only candidate, its refining run and the cause's re-seed made
+    to fail (both tries): the refinement stops at the base and probe runs (the fit is the line
+    through them),
+    the diagnosis goes on to its decision and names the failed runs; nothing is run for real
+    (the base and probe are the tests' above, copied)."""
+    import shutil
+    from fempic.errors import SolverError
+    from fempic.study import runner
+    case, data, out = hidden
+    runs_dir = tmp_path / "runs"
+    for d in ("base", "base_seed2", "p_s=30"):
+        if (out / "runs" / d).is_dir():
+            shutil.copytree(out / "runs" / d, runs_dir / d)
+    real = runner.runner(reuse=True)
+
+    def run(c, d):
+        if Path(d).name.startswith("p_s=") and Path(d).name != "p_s=30":
+            raise SolverError("packing Newton diverged (made to fail)")
+        return real(c, d)
+    rep = diagnosis.diagnose(case, data["p_s=10"], tmp_path / "o", run=run, names=["p_s"],
+                             refine=1, max_runs=1, runs_dir=runs_dir, log=lambda s: None)
+    (c,) = rep["candidates"]
+    assert c["name"] == "p_s" and c["refined"] is True and c["runs"] == 1
+    assert any(k.startswith("p_s=") and "made to fail" in v
+               for k, v in rep["failed_runs"].items()), rep["failed_runs"]
+    # the fit is the straight line through the base and the probe: the screening's (refine 0),
+    # to the minimiser's tolerance
+    rep0 = diagnosis.diagnose(case, data["p_s=10"], tmp_path / "o0", run=run, names=["p_s"],
+                              refine=0, max_runs=0, runs_dir=runs_dir, log=lambda s: None)
+    assert c["fitted"]["p_s"]["value"] == pytest.approx(
+        rep0["candidates"][0]["fitted"]["p_s"]["value"], rel=1e-4)
 
 
 def test_candidates_follow_the_case():

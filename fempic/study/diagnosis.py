@@ -31,11 +31,15 @@ The diagnosis, step by step (``diagnose``):
    in q through all of the candidate's runs, chi^2 minimised on that model (grid, then
    scipy.optimize.minimize_scalar), the case run at the minimum, until the minimum lands
    within 3 % of the range of a run already made (or `max_runs` runs).  A refined candidate's
-   chi^2 and Delta are those of its best real run.
+   value, chi^2 and Delta are those of the model at its minimum (the least chi^2 of noisy
+   runs would be biased low).  A candidate whose straight-line fit lands on the far side of
+   the case value from its probe, where it would be a cause, first gets a mirrored probe run.
 5. Decision, on chi^2 / B (B = max(1, chi^2_best / dof), the Birge ratio: the noise scaled up
    when the best fit is worse than the errors say): the best candidate is the cause if it
    lowers chi^2 below the base case's by more than chi2.isf(0.01 / N, 1) (N candidates: the
-   1 % level of the best of N one-parameter fits, Bonferroni), else the cause is "none";
+   1 % level of the best of N one-parameter fits, Bonferroni) and lowers the held-out lines'
+   Delta (cross-validation; ``rejected`` names a candidate that failed only this), else the
+   cause is "none";
    candidates within chi2.ppf(0.95, 1) = 3.84 of the best are ``confounded_with`` it.
 6. stderr of the fitted value (`fit.stderr_of`): from the local slope of the profile in q, and the
    shift one run's own noise would cause, at the base and at the cause's fitted value (its
@@ -281,8 +285,10 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         evals = sorted([(u0, base), (u1, m1)], key=lambda t: t[0])
         mlin = interp_model(evals, u)
         results[n] = dict(value=e.from_u(u), chi2=chi2(mlin), model=mlin,
-                          evals=evals, u=u, refined=False, runs=1,
+                          evals=evals, u=u, refined=False, runs=1, far=a < 0,
                           dirs={u0: jobs[0][1], u1: jobs[2 + k][1]})
+    _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_run, log,
+                   failed, camera, chi2_0, n_all=len(results))
     # 4. refine the best solver candidates with real runs
     order = sorted(cands, key=lambda n: results[n]["chi2"])[:max(0, refine)]
 
@@ -306,6 +312,17 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     from scipy.stats import chi2 as chi2_dist
     cause_chi2 = float(chi2_dist.isf(CAUSE_P / max(1, len(results)), 1))
     cause = best if best and (chi2_0 - results[best]["chi2"]) / birge > cause_chi2 else "none"
+    # and it must do better on the data the fit did not use: the held-out lines' Delta (with
+    # one group of lines, m_dot's deviation) must fall
+    rejected = None
+    if cause != "none":
+        before, after_c = _held_out_deviation(base, pts), _held_out_deviation(
+            results[cause]["model"], pts)
+        if not after_c < before:
+            rejected = dict(name=cause, held_out_before=before, held_out_after=after_c)
+            log(f"diagnose: {cause} fits better but not on the held-out data "
+                f"({before:.3f} -> {after_c:.3f}): no cause")
+            cause = "none"
     ranked = sorted(results, key=lambda n: results[n]["chi2"])
     devs = [seed_dev]
     next_base = None            # the runs of the case with the cause set, if both exist
@@ -316,10 +333,10 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         d = runs_dir / f"{cause}={results[cause]['value']:.6g}_seed2"
         try:
             summ = runs.attempt(c, d, run, log)
-        except RunFailed as e:              # the base's seed noise alone then
-            log(f"diagnose: the re-seeded run of the cause failed twice ({e}); its stderr "
+        except RunFailed as err:            # the base's seed noise alone then
+            log(f"diagnose: the re-seeded run of the cause failed twice ({err}); its stderr "
                 "uses the base case's seed noise alone")
-            failed[f"{cause} (re-seeded)"] = str(e)
+            failed[f"{cause} (re-seeded)"] = str(err)
         else:
             again = Model(sample(profiles_of(d), pts, camera), summ["m_dot"])
             devs.append((metric.vec(again) - metric.vec(results[cause]["model"]))
@@ -385,6 +402,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
                    camera="vy_err column" if pts.err.any()
                    else "none given (vy_err absent): the simulation's noise only",
                    birge=birge),
+        rejected=rejected,
         data=dict(lines=pts.ys, held_out_lines=pts.held_ys, n_fit=n_fit,
                   m_dot_measured=pts.m_dot, m_dot_in_fit=pts.m_fit, hold_out_rule=pts.rule,
                   held_out_gap=pts.gap, correlation_length=correlation_length(case)),
@@ -518,6 +536,65 @@ def diagnose_causes(case, measured, out, max_causes=1, runs_dir=None, log=print,
     return out_rep
 
 
+def _held_out_deviation(model, pts):
+    """Delta of the model on the held-out lines, or |m_dot / measured - 1| when no line is held
+    out (m_dot is then what the fit does not use; NaN without a measured m_dot)."""
+    held = ~pts.fit
+    if held.any():
+        return delta_of(model, pts, held)
+    return abs(model.m_dot / pts.m_dot - 1) if pts.m_dot else float("nan")
+
+
+def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_run, log,
+                   failed, camera, chi2_0, n_all):
+    """Step 3's second probe, on the far side: a candidate whose straight-line fit lands on
+    the other side of the case value from its probe (the probe stepped away from the truth),
+    and whose fit there would be a cause (chi^2 gain above chi2.isf(0.01 / N, 1)), gets a
+    run mirrored about the case value, u0 - (u1 - u0) (within its range and a valid case),
+    and is scored on the piecewise-linear model through its three runs.  The mirrored runs
+    of a case are the same for every data set, so a shared runs directory makes them once."""
+    from scipy.stats import chi2 as chi2_dist
+    from fempic.study import runner as runs
+    level = float(chi2_dist.isf(CAUSE_P / max(1, n_all), 1))
+    jobs, who = [], []
+    for n, q0 in cands.items():
+        r, e = results[n], EFFECTS[n]
+        if not r["far"] or chi2_0 - r["chi2"] <= level:
+            continue
+        lo_u, hi_u = e.u_bounds()
+        u0, u1 = float(e.to_u(q0)), float(e.to_u(probes[n]))
+        um = float(np.clip(2 * u0 - u1, lo_u, hi_u))
+        if abs(um - u0) < 1e-9 * (hi_u - lo_u):
+            continue                    # the case value is at the edge of the range
+        q = e.from_u(um)
+        try:
+            jobs.append((apply_effects(case, {n: q}), runs_dir / f"{n}={q:.6g}"))
+        except CaseError as err:
+            failed[f"{n}={q:.6g}"] = f"not a valid case: {err}"
+            continue
+        who.append((n, um))
+    if not jobs:
+        return
+    log("diagnose: far-side probes for " + ", ".join(n for n, _ in who))
+    sums = [MPI.COMM_WORLD.bcast(runs.cached(c, d) if MPI.COMM_WORLD.rank == 0 else None)
+            for c, d in jobs]
+    todo = [k for k, r in enumerate(sums) if r is None]
+    for k, r in zip(todo, runs.run_many([jobs[k] for k in todo], log=log, run=batch_run,
+                                        tolerate=True)):
+        sums[k] = r
+    for (n, um), (_, d), summ in zip(who, jobs, sums):
+        if "failed" in summ:
+            failed[d.name] = summ["failed"]
+            continue
+        r, e = results[n], EFFECTS[n]
+        r["evals"] = sorted(r["evals"] + [(um, Model(sample(profiles_of(d), pts, camera),
+                                                     summ["m_dot"]))], key=lambda t: t[0])
+        r["dirs"][um] = d
+        u, c2 = minimise_1d(lambda u: metric.chi2(interp_model(r["evals"], u)), *e.u_bounds())
+        r.update(value=e.from_u(u), u=u, chi2=c2, model=interp_model(r["evals"], u),
+                 runs=r["runs"] + 1)
+
+
 def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed, camera=None):
     """Stage 3 for one solver candidate: runs at the piecewise-linear model's minimum.  A run
     that fails twice ends the refinement at the runs made (noted in `failed`)."""
@@ -544,25 +621,34 @@ def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed, cam
         log(f"diagnose: refining {n} at {q:.6g}")
         try:
             summ = runs.attempt(c, d, run, log)
-        except RunFailed as e:
+        except RunFailed as err:
             log(f"diagnose: refining {n} stopped, the run at {q:.6g} failed twice")
-            failed[f"{n}={q:.6g}"] = str(e)
+            failed[f"{n}={q:.6g}"] = str(err)
             break
         evals = sorted(evals + [(u, Model(sample(profiles_of(d), pts, camera),
                                           summ["m_dot"]))], key=lambda t: t[0])
         dirs[u] = d
         n_runs += 1
-    # the candidate's figures are those of its best real run
-    u_b, m_b = min(evals, key=lambda t: metric.chi2(t[1]))
-    return dict(value=e.from_u(u_b), chi2=metric.chi2(m_b), model=m_b,
-                evals=evals, u=u_b, refined=True, runs=n_runs, dirs=dirs)
+    # the candidate's figures are those of the model through its runs at its minimum, not of
+    # its best run: the least chi^2 of several noisy runs is biased low, and the refinement
+    # stops within 3 % of the range of a run, which the model's minimum is not held to
+    u_m, c_m = minimise_1d(lambda u: metric.chi2(interp_model(evals, u)), lo_u, hi_u)
+    return dict(value=e.from_u(u_m), chi2=c_m, model=interp_model(evals, u_m),
+                evals=evals, u=u_m, refined=True, runs=n_runs, dirs=dirs)
 
 
 def report_md(rep, case_path):
     """diagnosis.md: the diagnosis `rep` (diagnose's dict) in words and a ranked table."""
     g = rep["gain"]
     lines = [f"# Diagnosis of {case_path}", ""]
-    if rep["cause"] == "none":
+    if rep["cause"] == "none" and rep.get("rejected"):
+        rj = rep["rejected"]
+        lines += [f"**Cause: none.** The best candidate, {rj['name']}, lowers chi^2 on the fit's "
+                  f"data by more than {rep['thresholds']['cause_chi2']:.1f} (the 1 % level over "
+                  f"{len(rep['candidates'])} candidates) but not the deviation on the held-out "
+                  f"data ({rj['held_out_before']:.3f} -> {rj['held_out_after']:.3f}): it fits "
+                  "the noise of the lines it was fitted on."]
+    elif rep["cause"] == "none":
         lines += ["**Cause: none.** No candidate lowers chi^2 below the case as given by more "
                   f"than {rep['thresholds']['cause_chi2']:.1f} (the 1 % level over "
                   f"{len(rep['candidates'])} candidates): the case agrees with the data within "
