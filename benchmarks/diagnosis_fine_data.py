@@ -27,6 +27,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("results/diagnosis_fine_data"))
     ap.add_argument("--runs", type=Path, default=None)
+    ap.add_argument("--resolution-check", type=float, default=None, metavar="F",
+                    help="diagnose with fempic diagnose --resolution-check F")
     args = ap.parse_args(argv)
     case = load_case("demos/cases/cylinder_small.toml", TINY)
     fine = apply_overrides(case, {"mesh.size": 0.0025, "time.dt": 2.5e-4,
@@ -42,12 +44,13 @@ def main(argv=None):
                                              r["m_dot"], 0.02, np.random.default_rng(9))
         rep = diagnosis.diagnose(case, MeasuredData(meta=meta, columns=cols), args.out / n,
                                  refine=2, max_runs=2, runs_dir=args.runs or args.out / "runs",
-                                 log=lambda s: None)
+                                 log=lambda s: None, resolution_check=args.resolution_check)
         g = rep["gain"]
         out[n] = dict(cause=rep["cause"], fitted=rep["fitted"], gain=g,
                       confounded_with=rep["confounded_with"], rejected=rep["rejected"],
                       top=[(c["name"], c["chi2"]) for c in rep["candidates"][:4]],
-                      base_chi2=rep["base"]["chi2"])
+                      base_chi2=rep["base"]["chi2"],
+                      discretisation=rep["noise"]["discretisation"])
         print(f"{n}: cause {rep['cause']} {rep['fitted']}; held-out Delta "
               f"{g['held_out_delta_before']:.3f} -> {g['held_out_delta_after']:.3f}", flush=True)
     print(json.dumps({"benchmark": "diagnosis_fine_data", "tiny": TINY,

@@ -9,7 +9,7 @@
     fempic compare CASE.toml --measured DATA.csv [--set K=V ...] [--out DIR]
     fempic diagnose CASE.toml --measured DATA.csv [--set K=V ...] [--candidates N1,N2,...]
                     [--hold-out Y1,Y2] [--refine N] [--max-runs N] [--max-causes N]
-                    [--runs RUNS] [--out DIR]
+                    [--resolution-check F] [--runs RUNS] [--out DIR]
     fempic sweep CASE.toml --param KEY --values V1,V2,... [--measured DATA.csv] [--out DIR]
     fempic sensitivity CASE.toml [--params K1,K2,...] [--rel 0.05] [--out DIR]
     fempic calibrate CASE.toml (--target M | --measured DATA.csv) [--param outlet.width]
@@ -31,7 +31,7 @@ synthesize -> fempic.study.diagnosis.synthesize_cmd(args) (args.effects: dict na
 args.noise, args.seed, args.output); compare / diagnose -> fempic.study.diagnosis.compare_cmd /
 diagnose_cmd (args.measured: list of paths, args.piv_offset, args.piv_scale, args.piv_flip_y;
 diagnose also args.candidates, args.hold_out, args.refine, args.max_runs, args.max_causes,
-args.runs);
+args.resolution_check, args.runs);
 sweep -> fempic.study.sweep.sweep_cmd (args.param, args.values: list, args.measured);
 sensitivity -> fempic.study.sweep.sensitivity_cmd (args.params: list of dotted keys,
 args.rel); calibrate -> fempic.study.calibration.calibrate_cmd (args.target, args.param,
@@ -219,6 +219,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refine the N best parameter/physics candidates with real runs (default 3)")
     p.add_argument("--max-runs", type=int, default=4, metavar="N",
                    help="at most N refining runs per candidate (default 4)")
+    p.add_argument("--resolution-check", type=float, default=None, metavar="F",
+                   help="run the base case once more with mesh.size / F and time.dt / F and "
+                        "count the difference, the model's discretisation error, out of every "
+                        "candidate's fit (F > 1; default: no such run)")
     p.add_argument("--max-causes", type=int, default=1, metavar="N",
                    help="set the cause at its fitted value and diagnose again, until no cause "
                         "or N causes (default 1)")

@@ -357,6 +357,36 @@ def test_two_hidden_effects_are_named_one_after_the_other(hidden):
     assert "Causes, one after the other" in diagnosis.report_md(rep, "case.toml")
 
 
+def test_the_models_discretisation_error_is_not_a_cause(hidden, tmp_path):
+    """Data the diagnosis' own discretisation did not make: runs on a 2.5 mm mesh with half the
+    time step and another seed (77), with no effect and with mu_w = 0.3, diagnosed on the
+    4 mm case with --resolution-check 1.6 (its base run again at 2.5 mm, dt / 1.6; the
+    difference a free direction).  Without the check the no-effect data are given a cause
+    (diameter, held-out Delta 0.161 -> 0.072: benchmarks/diagnosis_fine_data.py); with it the
+    cause is "none", and mu_w is named within 3 stderr or 10 % of 0.3."""
+    from fempic.study import runner
+    case, _, out = hidden
+    fine = apply_overrides(case, {"mesh.size": 0.0025, "time.dt": 2.5e-4,
+                                  "particles.seed": 77})
+    sets = {"none": {}, "side_wall_friction=0.3": {"side_wall_friction": 0.3}}
+    runs = runner.run_many([(diagnosis.apply_effects(fine, e), tmp_path / n)
+                            for n, e in sets.items()], log=lambda s: None)
+    reps = {}
+    for n, r in zip(sets, runs):
+        cols, meta = diagnosis.camera_sample(diagnosis.profile_rows(Path(r["run_dir"])),
+                                             r["m_dot"], 0.02, np.random.default_rng(9))
+        reps[n] = diagnosis.diagnose(case, MeasuredData(meta=meta, columns=cols),
+                                     tmp_path / f"d_{n}", refine=2, max_runs=2,
+                                     runs_dir=out / "runs", log=lambda s: None,
+                                     resolution_check=1.6)
+    print("\n", {n: (r["cause"], r["fitted"], r["noise"]["discretisation"])
+                 for n, r in reps.items()})
+    assert reps["none"]["cause"] == "none", reps["none"]["candidates"][:3]
+    assert reps["none"]["noise"]["discretisation"]["delta"] > 0.05     # there is one to count
+    f = reps["side_wall_friction=0.3"]["fitted"]["side_wall_friction"]
+    assert abs(f["value"] - 0.3) < max(3 * f["stderr"], 0.03), f
+
+
 def test_diagnose_command_writes_the_interface_files(hidden, tmp_path):
     """`fempic diagnose` end to end (the runs shared with the tests above through --runs):
     diagnosis.json with the keys of interfaces.md, diagnosis.md, the two plots; exit 0."""

@@ -22,6 +22,8 @@ The diagnosis, step by step (``diagnose``):
    base run with another seed, over sqrt 2); the simulation's flux level is one correlated
    mode known to s_level (the base run's batch-means error of m_dot, relative):
    C = diag(vy_err^2 + (s_sim v)^2) + g g', g = s_level (v, m_dot); chi^2 = r' C^-1 r.
+   With a resolution check (`--resolution-check F`) the base's difference from a run with
+   mesh.size / F and time.dt / F, the model's discretisation error, is a free direction.
 3. Runs: the base case, its re-seed, and for each solver candidate (parameter or physics) one
    probe run at Effect.probe(q0), side by side on the cores.  A solver candidate is scored
    first on the straight line through its two runs (the linear response, fitted in closed
@@ -161,7 +163,8 @@ def solver_candidates(case, names=None):
 
 
 def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3, max_runs=4,
-             runs_dir=None, log=print, camera=None, exclude=(), base_dirs=None, free=()):
+             runs_dir=None, log=print, camera=None, exclude=(), base_dirs=None, free=(),
+             resolution_check=None):
     """The diagnosis of `case` against `measured` (MeasuredData); runs go to runs_dir (default
     out/runs), where earlier runs of the same cases are reused.  run(case, dir) ->
     run_summary: how one case is run (default fempic.study.runner.runner(reuse=True), the first
@@ -173,7 +176,10 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     exclude: effect names not tried; base_dirs: the directories of
     the base run and its re-seed, when they exist elsewhere (``diagnose_causes``); free: the
     causes already set that every candidate may adjust along their measured responses
-    (``_direction`` of the diagnosis that named them; Metric.with_free).  Returns the
+    (``_direction`` of the diagnosis that named them; Metric.with_free); resolution_check: a
+    factor F > 1: the base case is run once more with mesh.size / F and time.dt / F, and the
+    difference of the two runs, the model's own discretisation error, is a free direction of
+    the metric (no candidate is credited for what a finer model would change).  Returns the
     diagnosis.json dict (interfaces.md)."""
     from fempic.study import runner as runs
     for what, v in (("--refine", refine), ("--max-runs", max_runs)):
@@ -221,6 +227,16 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         jobs.append((c1, runs_dir / f"{n}={q1:.6g}"))
     for n in invalid:
         log(f"diagnose: candidate {n} dropped, {invalid[n]}")
+    fine_job = None
+    if resolution_check is not None:
+        F = resolution_check
+        if not isinstance(F, (int, float)) or not F > 1:
+            raise CaseError(f"--resolution-check {F!r}: must be a number > 1 (the finer run "
+                            "has mesh.size / F and time.dt / F)")
+        fine_job = (apply_overrides(case, {"mesh.size": case.mesh.size / F,
+                                           "time.dt": case.time.dt / F}),
+                    runs_dir / f"base_finer_{F:g}")
+        jobs.append(fine_job)
     cands = {n: q for n, q in cands.items() if n not in invalid}
     # earlier runs are reused; the others run as many at once as cores (serially launched)
     # or one after the other on all ranks (mpirun); a run failing twice drops its candidate
@@ -230,6 +246,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     for k, r in zip(todo, runs.run_many([jobs[k] for k in todo], log=log, run=batch_run,
                                         tolerate=True)):
         sums[k] = r
+    fine_sum = (jobs.pop(), sums.pop())[1] if fine_job is not None else None
     for k in (0, 1):
         if "failed" in sums[k]:
             raise RunFailed(f"diagnose: the base case's run ({jobs[k][1]}) failed, so nothing "
@@ -251,9 +268,22 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     s_level = (m_err / base.m_dot if m_err is not None and np.isfinite(m_err) and base.m_dot > 0
                else s_sim_m)
     metric = Metric(pts, s_sim, s_sim_m, s_level)
-    if free:
+    disc, e_disc = None, []
+    if fine_sum is not None and "failed" in fine_sum:
+        failed["base (finer)"] = fine_sum["failed"]
+        log("diagnose: the finer run of the base failed twice: no resolution check")
+    elif fine_sum is not None:
+        mf = Model(sample(profiles_of(fine_job[1]), pts, camera), fine_sum["m_dot"])
+        both = metric.vec(mf, nan=np.nan) - metric.vec(base, nan=np.nan)
+        e_disc = [np.where(np.isfinite(both), metric.vec(mf) - metric.vec(base), 0.0)]
+        # Delta of the base against the finer run at the measured points: the size of the error
+        disc = dict(factor=resolution_check, run=str(fine_job[1]),
+                    delta=obs.delta(base.v, mf.v)["delta"], m_dot=mf.m_dot,
+                    m_dot_base=base.m_dot)
+    if free or e_disc:
+        # the discretisation direction last: the causes' moves are the first len(free)
         metric = metric.with_free([response(f, metric, profs[0], base, pts, camera)
-                                   for f in free])
+                                   for f in free] + e_disc)
     seed_dev = (metric.vec(reseed) - metric.vec(base)) / math.sqrt(2)
     chi2 = metric.chi2
     chi2_0 = chi2(base)
@@ -398,7 +428,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         gain=gain, candidates=cand_out, confounded_with=confounded, failed_runs=failed,
         base=dict(chi2=chi2_0, score=chi2_0 / max(1, n_fit), mass_flux=base.m_dot,
                   values={n: q for n, q in cands.items()}),
-        noise=dict(s_sim=s_sim, s_sim_m_dot=s_sim_m, s_level=s_level,
+        noise=dict(s_sim=s_sim, s_sim_m_dot=s_sim_m, s_level=s_level, discretisation=disc,
                    camera="vy_err column" if pts.err.any()
                    else "none given (vy_err absent): the simulation's noise only",
                    birge=birge),
@@ -725,7 +755,8 @@ def diagnose_cmd(args):
     args.out.mkdir(parents=True, exist_ok=True)
     rep = diagnose_causes(args.case, meas, args.out, max_causes=args.max_causes,
                           names=args.candidates, hold_out=args.hold_out, refine=args.refine,
-                          max_runs=args.max_runs, runs_dir=args.runs)
+                          max_runs=args.max_runs, runs_dir=args.runs,
+                          resolution_check=args.resolution_check)
     models = rep.pop("_models")
     if MPI.COMM_WORLD.rank == 0:
         write_json(args.out / "diagnosis.json", rep)
