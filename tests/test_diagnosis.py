@@ -417,6 +417,8 @@ def test_diagnose_command_writes_the_interface_files(hidden, tmp_path):
                  "--candidates", "p_s,wall_typo", "--out", str(tmp_path / "bad")]) == 2
     assert main(["diagnose", "demos/cases/cylinder_small.toml", *sets, "--measured", str(csv),
                  "--max-causes", "0", "--out", str(tmp_path / "bad")]) == 2
+    assert main(["diagnose", "demos/cases/cylinder_small.toml", *sets, "--measured", str(csv),
+                 "--resolution-check", "1", "--out", str(tmp_path / "bad")]) == 2
 
 
 def test_a_candidate_whose_runs_fail_is_dropped_and_reported(hidden, tmp_path):
