@@ -240,12 +240,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     cands = {n: q for n, q in cands.items() if n not in invalid}
     # earlier runs are reused; the others run as many at once as cores (serially launched)
     # or one after the other on all ranks (mpirun); a run failing twice drops its candidate
-    sums = [MPI.COMM_WORLD.bcast(runs.cached(c, d) if MPI.COMM_WORLD.rank == 0 else None)
-            for c, d in jobs]
-    todo = [k for k, r in enumerate(sums) if r is None]
-    for k, r in zip(todo, runs.run_many([jobs[k] for k in todo], log=log, run=batch_run,
-                                        tolerate=True)):
-        sums[k] = r
+    sums = _run_batch(jobs, log, batch_run)
     fine_sum = (jobs.pop(), sums.pop())[1] if fine_job is not None else None
     for k in (0, 1):
         if "failed" in sums[k]:
@@ -566,6 +561,20 @@ def diagnose_causes(case, measured, out, max_causes=1, runs_dir=None, log=print,
     return out_rep
 
 
+def _run_batch(jobs, log, batch_run):
+    """The run summaries of jobs [(case, dir)]: earlier runs of the same case in the same dir
+    reused, the others side by side (runner.run_many; a run that fails twice gives
+    {"failed": message})."""
+    from fempic.study import runner as runs
+    sums = [MPI.COMM_WORLD.bcast(runs.cached(c, d) if MPI.COMM_WORLD.rank == 0 else None)
+            for c, d in jobs]
+    todo = [k for k, r in enumerate(sums) if r is None]
+    for k, r in zip(todo, runs.run_many([jobs[k] for k in todo], log=log, run=batch_run,
+                                        tolerate=True)):
+        sums[k] = r
+    return sums
+
+
 def _held_out_deviation(model, pts):
     """Delta of the model on the held-out lines, or |m_dot / measured - 1| when no line is held
     out (m_dot is then what the fit does not use; NaN without a measured m_dot)."""
@@ -584,7 +593,6 @@ def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_ru
     and is scored on the piecewise-linear model through its three runs.  The mirrored runs
     of a case are the same for every data set, so a shared runs directory makes them once."""
     from scipy.stats import chi2 as chi2_dist
-    from fempic.study import runner as runs
     level = float(chi2_dist.isf(CAUSE_P / max(1, n_all), 1))
     jobs, who = [], []
     for n, q0 in cands.items():
@@ -606,12 +614,7 @@ def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_ru
     if not jobs:
         return
     log("diagnose: far-side probes for " + ", ".join(n for n, _ in who))
-    sums = [MPI.COMM_WORLD.bcast(runs.cached(c, d) if MPI.COMM_WORLD.rank == 0 else None)
-            for c, d in jobs]
-    todo = [k for k, r in enumerate(sums) if r is None]
-    for k, r in zip(todo, runs.run_many([jobs[k] for k in todo], log=log, run=batch_run,
-                                        tolerate=True)):
-        sums[k] = r
+    sums = _run_batch(jobs, log, batch_run)
     for (n, um), (_, d), summ in zip(who, jobs, sums):
         if "failed" in summ:
             failed[d.name] = summ["failed"]
