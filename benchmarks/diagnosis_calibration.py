@@ -59,10 +59,7 @@ def main(argv=None):
     jobs = [(diagnosis.apply_effects(apply_overrides(case, {"particles.seed": 1000 + i}),
                                      split_effects(eff)[0]), args.out / "truth" / f"{i:03d}")
             for i, (_, _, eff) in enumerate(sets)]
-    truths = [runner.cached(c, d) for c, d in jobs]        # an earlier call's runs are kept
-    todo = [k for k, r in enumerate(truths) if r is None]
-    for k, r in zip(todo, runner.run_many([jobs[k] for k in todo], log=print)):
-        truths[k] = r
+    truths = runner.run_many(jobs, log=print, reuse=True)  # an earlier call's runs are kept
     rows = []
     for i, ((name, q, eff), r) in enumerate(zip(sets, truths)):
         cols, meta = diagnosis.camera_sample(

@@ -34,10 +34,7 @@ def main(argv=None):
     fine = apply_overrides(case, {"mesh.size": 0.0025, "time.dt": 2.5e-4,
                                   "particles.seed": 77})
     jobs = [(diagnosis.apply_effects(fine, e), args.out / "truth" / n) for n, e in SETS.items()]
-    res = [runner.cached(c, d) for c, d in jobs]
-    todo = [k for k, r in enumerate(res) if r is None]
-    for k, r in zip(todo, runner.run_many([jobs[k] for k in todo], log=print)):
-        res[k] = r
+    res = runner.run_many(jobs, log=print, reuse=True)
     out = {}
     for (n, e), r in zip(SETS.items(), res):
         cols, meta = diagnosis.camera_sample(diagnosis.profile_rows(Path(r["run_dir"])),

@@ -48,7 +48,7 @@ def main(argv=None):
     truth = apply_overrides(case, {"particles.seed": 7})
     need = {r for r in rows if r in ROWS} | {TWO[r][0] for r in rows if r in TWO}
     jobs = [(diagnosis.apply_effects(truth, ROWS[n]), args.out / "truth" / n) for n in need]
-    done = dict(zip(need, runner.run_many(jobs, log=print)))
+    done = dict(zip(need, runner.run_many(jobs, log=print, reuse=True)))
     data = {}
     for n in rows:
         src, cam, rng = ((*TWO[n], 6) if n in TWO else (n, split_effects(ROWS[n])[1], 5))

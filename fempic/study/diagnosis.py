@@ -67,9 +67,10 @@ from fempic.case import CaseError, apply_overrides
 from fempic.errors import RunFailed
 from fempic.study.effects import (EFFECTS, apply_effects, camera_sample, case_value,
                                   split_effects)
-from fempic.study.fit import (Metric, Model, Points, delta_detail, delta_of, interp_model,
-                              linear_fit, minimise_1d, nearest_line, profile_rows, profiles_of,
-                              response, sample, stderr_of)
+from fempic.study.fit import (Metric, Model, Points, bracket, delta_detail, delta_of,
+                              interp_model, linear_fit, minimise_1d, model_minimum,
+                              nearest_line, profile_rows, profiles_of, response, sample, slope,
+                              stderr_of)
 from fempic.observe.measured import write_measured
 
 __all__ = ["apply_effects", "camera_sample", "compare", "diagnose", "diagnose_causes",
@@ -240,8 +241,11 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     cands = {n: q for n, q in cands.items() if n not in invalid}
     # earlier runs are reused; the others run as many at once as cores (serially launched)
     # or one after the other on all ranks (mpirun); a run failing twice drops its candidate
-    sums = _run_batch(jobs, log, batch_run)
-    fine_sum = (jobs.pop(), sums.pop())[1] if fine_job is not None else None
+    sums = runs.run_many(jobs, log=log, run=batch_run, tolerate=True, reuse=True)
+    fine_sum = None
+    if fine_job is not None:            # the finer base: not a candidate's run
+        jobs.pop()
+        fine_sum = sums.pop()
     for k in (0, 1):
         if "failed" in sums[k]:
             raise RunFailed(f"diagnose: the base case's run ({jobs[k][1]}) failed, so nothing "
@@ -269,8 +273,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         log("diagnose: the finer run of the base failed twice: no resolution check")
     elif fine_sum is not None:
         mf = Model(sample(profiles_of(fine_job[1]), pts, camera), fine_sum["m_dot"])
-        both = metric.vec(mf, nan=np.nan) - metric.vec(base, nan=np.nan)
-        e_disc = [np.where(np.isfinite(both), metric.vec(mf) - metric.vec(base), 0.0)]
+        e_disc = [slope(metric, base, mf, 1.0)]
         # Delta of the base against the finer run at the measured points: the size of the error
         disc = dict(factor=resolution_check, run=str(fine_job[1]),
                     delta=obs.delta(base.v, mf.v)["delta"], m_dot=mf.m_dot,
@@ -374,8 +377,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         r = results[cause]
         direction = dict(name=cause, kind=EFFECTS[cause].kind, u=r["u"])
         if EFFECTS[cause].kind != "measurement":
-            us = np.array([u for u, _ in r["evals"]])
-            j = int(np.clip(np.searchsorted(us, r["u"]) - 1, 0, len(us) - 2))
+            j = bracket(r["evals"], r["u"])
             direction["runs"] = tuple((u, r["dirs"][u], m.m_dot) for u, m in r["evals"][j:j + 2])
     # the causes already set, moved along their responses with the cause (or with none)
     b = metric.shift(results[cause]["model"] if cause != "none" else base)
@@ -561,20 +563,6 @@ def diagnose_causes(case, measured, out, max_causes=1, runs_dir=None, log=print,
     return out_rep
 
 
-def _run_batch(jobs, log, batch_run):
-    """The run summaries of jobs [(case, dir)]: earlier runs of the same case in the same dir
-    reused, the others side by side (runner.run_many; a run that fails twice gives
-    {"failed": message})."""
-    from fempic.study import runner as runs
-    sums = [MPI.COMM_WORLD.bcast(runs.cached(c, d) if MPI.COMM_WORLD.rank == 0 else None)
-            for c, d in jobs]
-    todo = [k for k, r in enumerate(sums) if r is None]
-    for k, r in zip(todo, runs.run_many([jobs[k] for k in todo], log=log, run=batch_run,
-                                        tolerate=True)):
-        sums[k] = r
-    return sums
-
-
 def _held_out_deviation(model, pts):
     """Delta of the model on the held-out lines, or |m_dot / measured - 1| when no line is held
     out (m_dot is then what the fit does not use; NaN without a measured m_dot)."""
@@ -593,6 +581,7 @@ def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_ru
     and is scored on the piecewise-linear model through its three runs.  The mirrored runs
     of a case are the same for every data set, so a shared runs directory makes them once."""
     from scipy.stats import chi2 as chi2_dist
+    from fempic.study import runner as runs
     level = float(chi2_dist.isf(CAUSE_P / max(1, n_all), 1))
     jobs, who = [], []
     for n, q0 in cands.items():
@@ -614,7 +603,7 @@ def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_ru
     if not jobs:
         return
     log("diagnose: far-side probes for " + ", ".join(n for n, _ in who))
-    sums = _run_batch(jobs, log, batch_run)
+    sums = runs.run_many(jobs, log=log, run=batch_run, tolerate=True, reuse=True)
     for (n, um), (_, d), summ in zip(who, jobs, sums):
         if "failed" in summ:
             failed[d.name] = summ["failed"]
@@ -623,7 +612,7 @@ def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_ru
         r["evals"] = sorted(r["evals"] + [(um, Model(sample(profiles_of(d), pts, camera),
                                                      summ["m_dot"]))], key=lambda t: t[0])
         r["dirs"][um] = d
-        u, c2 = minimise_1d(lambda u: metric.chi2(interp_model(r["evals"], u)), *e.u_bounds())
+        u, c2 = model_minimum(r["evals"], metric, *e.u_bounds())
         r.update(value=e.from_u(u), u=u, chi2=c2, model=interp_model(r["evals"], u),
                  runs=r["runs"] + 1)
 
@@ -638,8 +627,7 @@ def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed, cam
     dirs = dict(res.get("dirs", {}))
     n_runs = res["runs"]
     for _ in range(max_runs):
-        u, _c = minimise_1d(lambda u: metric.chi2(interp_model(evals, u)),
-                             lo_u, hi_u)
+        u, _c = model_minimum(evals, metric, lo_u, hi_u)
         near = min(abs(u - ue) for ue, _ in evals)
         if near < 0.03 * (hi_u - lo_u):
             break
@@ -665,7 +653,7 @@ def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed, cam
     # the candidate's figures are those of the model through its runs at its minimum, not of
     # its best run: the least chi^2 of several noisy runs is biased low, and the refinement
     # stops within 3 % of the range of a run, which the model's minimum is not held to
-    u_m, c_m = minimise_1d(lambda u: metric.chi2(interp_model(evals, u)), lo_u, hi_u)
+    u_m, c_m = model_minimum(evals, metric, lo_u, hi_u)
     return dict(value=e.from_u(u_m), chi2=c_m, model=interp_model(evals, u_m),
                 evals=evals, u=u_m, refined=True, runs=n_runs, dirs=dirs)
 

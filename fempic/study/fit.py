@@ -14,9 +14,9 @@ import numpy as np
 from fempic.observe import observables as obs
 from fempic.study.effects import EFFECTS, camera_view
 
-__all__ = ["Metric", "Model", "Points", "delta_detail", "delta_of", "interp_model", "linear_fit",
-           "minimise_1d", "nearest_line", "profile_rows", "profiles_of", "response", "sample",
-           "stderr_of"]
+__all__ = ["Metric", "Model", "Points", "bracket", "delta_detail", "delta_of", "interp_model",
+           "linear_fit", "minimise_1d", "model_minimum", "nearest_line", "profile_rows",
+           "profiles_of", "response", "sample", "slope", "stderr_of"]
 
 
 def nearest_line(ys, y):
@@ -228,11 +228,25 @@ def linear_fit(m0, m1, metric):
     return (metric.dot(d, r) / den if den > 0 else 0.0), den
 
 
+def bracket(evals, u):
+    """j of the pair of runs evals[j], evals[j + 1] (evals = [(u_j, Model_j)] sorted by u) that
+    brackets u; outside the runs, the end pair."""
+    us = np.array([e[0] for e in evals])
+    return int(np.clip(np.searchsorted(us, u) - 1, 0, len(us) - 2))
+
+
+def slope(metric, ma, mb, du):
+    """(mb - ma) / du as metric's vector; points where either model has no value (the
+    obstacle's bins moving in or out) carry no slope: their 100 % deviations jump, they do not
+    vary."""
+    both = metric.vec(ma, nan=np.nan) - metric.vec(mb, nan=np.nan)
+    return np.where(np.isfinite(both), metric.vec(mb) - metric.vec(ma), 0.0) / du
+
+
 def interp_model(evals, u):
     """The piecewise-linear model in u through the runs evals = [(u_j, Model_j)] (sorted by u),
     extrapolated linearly from the two end runs."""
-    us = np.array([e[0] for e in evals])
-    j = int(np.clip(np.searchsorted(us, u) - 1, 0, len(us) - 2))
+    j = bracket(evals, u)
     (ua, ma), (ub, mb) = evals[j], evals[j + 1]
     t = (u - ua) / (ub - ua)
     return Model(ma.v + t * (mb.v - ma.v), ma.m_dot + t * (mb.m_dot - ma.m_dot))
@@ -252,6 +266,12 @@ def minimise_1d(f, lo, hi, n_grid=201):
     return float(g[i]), float(vals[i])
 
 
+def model_minimum(evals, metric, lo, hi):
+    """(u, chi^2) at the minimum on [lo, hi] of chi^2 of the piecewise-linear model through
+    the runs evals."""
+    return minimise_1d(lambda u: metric.chi2(interp_model(evals, u)), lo, hi)
+
+
 def stderr_of(effect, u_best, evals, metric, birge, seed_dev):
     """sigma of the fitted value, from the local slope J = dv/du of the runs bracketing u_best
     (least squares in u in the metric C^-1):
@@ -264,13 +284,9 @@ def stderr_of(effect, u_best, evals, metric, birge, seed_dev):
     and sigma_u^2 = sigma_d^2 + sigma_s^2, in the value's units (times q for log-scaled)."""
     if len(evals) < 2:
         return float("nan")
-    us = np.array([e[0] for e in evals])
-    j = int(np.clip(np.searchsorted(us, u_best) - 1, 0, len(us) - 2))
+    j = bracket(evals, u_best)
     (ua, ma), (ub, mb) = evals[j], evals[j + 1]
-    # points where either run has no value (the obstacle's bins moving in or out) carry no
-    # slope: their 100 % deviations jump, they do not vary
-    both = metric.vec(ma, nan=np.nan) - metric.vec(mb, nan=np.nan)
-    J = np.where(np.isfinite(both), metric.vec(mb) - metric.vec(ma), 0.0) / (ub - ua)
+    J = slope(metric, ma, mb, ub - ua)
     info = metric.dot(J, J)
     proj = max(abs(metric.dot(J, dev)) for dev in seed_dev)
     if info <= 0:
@@ -293,5 +309,4 @@ def response(f, metric, base_prof, base, pts, camera):
     (ua, da, m_a), (ub, db, m_b) = f["runs"]
     ma = Model(sample(profiles_of(da), pts, camera), m_a)
     mb = Model(sample(profiles_of(db), pts, camera), m_b)
-    both = metric.vec(ma, nan=np.nan) - metric.vec(mb, nan=np.nan)
-    return np.where(np.isfinite(both), metric.vec(mb) - metric.vec(ma), 0.0) / (ub - ua)
+    return slope(metric, ma, mb, ub - ua)

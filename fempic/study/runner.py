@@ -248,14 +248,22 @@ def workers_for(n_runs: int, comm_size: int = 1) -> int:
 
 
 def run_many(jobs: Sequence[tuple[Case, Path]], comm=None, log: Callable[[str], None] = print,
-             run: Callable[[Case, Path], dict] | None = None, tolerate: bool = False
-             ) -> list[dict]:
+             run: Callable[[Case, Path], dict] | None = None, tolerate: bool = False,
+             reuse: bool = False) -> list[dict]:
     """Run each (case, run_dir), each failure retried once (`attempt`); results in the order
     given (see the module docstring).  run: how one case is run (default: worker processes
     when launched serially, here on all ranks under mpirun); tolerate: a run that failed twice
-    gives ``{"failed": message, "run_dir": ...}`` in its place instead of a RunFailed."""
+    gives ``{"failed": message, "run_dir": ...}`` in its place instead of a RunFailed; reuse:
+    an earlier run of the same case in the same directory (`cached`) is returned, not run
+    again, and only the others run side by side."""
     from mpi4py import MPI
     comm = MPI.COMM_WORLD if comm is None else comm
+    if reuse:
+        out = [comm.bcast(cached(c, d) if comm.rank == 0 else None, root=0) for c, d in jobs]
+        todo = [k for k, r in enumerate(out) if r is None]
+        for k, r in zip(todo, run_many([jobs[k] for k in todo], comm, log, run, tolerate)):
+            out[k] = r
+        return out
     n = 1 if run is not None else workers_for(len(jobs), comm.size)
     if run is None:
         run = (lambda c, d: run_one(c, d, comm)) if n == 1 else _run_subprocess
