@@ -228,6 +228,23 @@ def test_a_bin_the_model_leaves_empty_is_a_miss():
     assert d["delta"] == pytest.approx(np.sqrt((17 * 0.01 + 2) / 19), rel=1e-12)
 
 
+def test_the_gain_without_held_out_lines():
+    """The gain's held-out figure (what step 5's held-out test compares): with every line one
+    group nothing is held out, so m_dot, which the fit then does not use, is: |m / m_meas - 1|
+    (here 110 / 100 - 1 = 0.1 before, 0 after); without a measured m_dot there is no held-out
+    figure at all, and so no held-out test."""
+    from fempic.study.diagnosis import _gain
+    v = -0.2 * np.ones(20)
+    pts = fit.Points(_points(v, 0.002, m_dot=100.0), min_gap=0.008)     # lines 5 mm apart
+    assert not pts.m_fit and not (~pts.fit).any()
+    g = _gain(fit.Model(v, 110.0), fit.Model(v, 100.0), pts)
+    assert g["held_out_delta_before"] == pytest.approx(0.1, rel=1e-12)
+    assert g["held_out_delta_after"] == 0.0
+    no_m = MeasuredData(meta={}, columns=dict(_points(v, 0.002).columns))
+    g = _gain(fit.Model(v, 110.0), fit.Model(v, 100.0), fit.Points(no_m, min_gap=0.008))
+    assert "held_out_delta_before" not in g and g["delta_before"] == 0.0
+
+
 # ---------------------------------------------------------------- hidden effects, end to end
 # Synthetic data with one hidden effect each (or none), made with another particle seed than
 # the diagnosis' own runs (7 against the case's 1: the data's run-to-run noise is not the

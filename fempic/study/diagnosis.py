@@ -344,9 +344,9 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     # one group of lines, m_dot's deviation) must fall
     rejected = None
     if cause != "none":
-        before, after_c = _held_out_deviation(base, pts), _held_out_deviation(
-            results[cause]["model"], pts)
-        if not after_c < before:
+        g = _gain(base, results[cause]["model"], pts)
+        before, after_c = g.get("held_out_delta_before"), g.get("held_out_delta_after")
+        if before is not None and not after_c < before:   # no held-out data: no such test
             rejected = dict(name=cause, held_out_before=before, held_out_after=after_c)
             log(f"diagnose: {cause} fits better but not on the held-out data "
                 f"({before:.3f} -> {after_c:.3f}): no cause")
@@ -406,18 +406,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         n for n in ranked if n != cause and (results[n]["chi2"] - results[cause]["chi2"]) / birge
         < CONFOUND_CHI2]
     after = results[cause]["model"] if cause != "none" else base
-    every = np.ones_like(pts.fit)
-    held = ~pts.fit
-    gain = dict(delta_before=delta_of(base, pts, every), delta_after=delta_of(after, pts, every))
-    if held.any():
-        hb, ha = delta_detail(base, pts, held), delta_detail(after, pts, held)
-        gain.update(held_out_delta_before=hb["delta"], held_out_delta_after=ha["delta"],
-                    held_out_points=dict(used=ha["n_used"], excluded=ha["n_excluded"],
-                                         missed_before=hb["n_missed"],
-                                         missed_after=ha["n_missed"]))
-    elif pts.m_dot:                   # one line: m_dot is what the fit did not use
-        gain.update(held_out_delta_before=abs(base.m_dot / pts.m_dot - 1),
-                    held_out_delta_after=abs(after.m_dot / pts.m_dot - 1))
+    gain = _gain(base, after, pts)
     rep = dict(
         cause=cause,
         fitted={} if cause == "none" else {cause: dict(value=results[cause]["value"],
@@ -549,12 +538,7 @@ def diagnose_causes(case, measured, out, max_causes=1, runs_dir=None, log=print,
     first, last = steps[0], steps[-1]
     pts = first["_models"]["pts"]
     base, after = first["_models"]["base"], last["_models"]["after"]
-    every, held = np.ones_like(pts.fit), ~pts.fit
-    gain_all = dict(delta_before=delta_of(base, pts, every),
-                    delta_after=delta_of(after, pts, every))
-    if held.any():
-        gain_all.update(held_out_delta_before=delta_of(base, pts, held),
-                        held_out_delta_after=delta_of(after, pts, held))
+    gain_all = _gain(base, after, pts)
     out_rep = {k: v for k, v in first.items() if not k.startswith("_")}
     out_rep.update(causes=causes, gain_all=gain_all, max_causes=max_causes, stopped=stopped,
                    polish_runs=polish,
@@ -563,13 +547,23 @@ def diagnose_causes(case, measured, out, max_causes=1, runs_dir=None, log=print,
     return out_rep
 
 
-def _held_out_deviation(model, pts):
-    """Delta of the model on the held-out lines, or |m_dot / measured - 1| when no line is held
-    out (m_dot is then what the fit does not use; NaN without a measured m_dot)."""
-    held = ~pts.fit
+def _gain(base, after, pts):
+    """Delta (eq. 13) of the base and of `after` at all points and at the held-out ones, with
+    the held-out points used, excluded and missed; with no line held out, m_dot's relative
+    deviation is the held-out figure (m_dot is then what the fit did not use), and without a
+    measured m_dot there is none."""
+    every, held = np.ones_like(pts.fit), ~pts.fit
+    gain = dict(delta_before=delta_of(base, pts, every), delta_after=delta_of(after, pts, every))
     if held.any():
-        return delta_of(model, pts, held)
-    return abs(model.m_dot / pts.m_dot - 1) if pts.m_dot else float("nan")
+        hb, ha = delta_detail(base, pts, held), delta_detail(after, pts, held)
+        gain.update(held_out_delta_before=hb["delta"], held_out_delta_after=ha["delta"],
+                    held_out_points=dict(used=ha["n_used"], excluded=ha["n_excluded"],
+                                         missed_before=hb["n_missed"],
+                                         missed_after=ha["n_missed"]))
+    elif pts.m_dot:
+        gain.update(held_out_delta_before=abs(base.m_dot / pts.m_dot - 1),
+                    held_out_delta_after=abs(after.m_dot / pts.m_dot - 1))
+    return gain
 
 
 def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_run, log,
