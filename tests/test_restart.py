@@ -48,6 +48,14 @@ def _same_results(a: Path, b: Path):
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
 
 
+def _parcel_series(run: Path):
+    """The times of parcels.xdmf's snapshots and the parcels in each (over its ranks' grids)."""
+    steps = ET.parse(run / "parcels.xdmf").getroot().findall("Domain/Grid/Grid")
+    return ([float(g.find("Time").get("Value")) for g in steps],
+            [sum(int(u.find("Topology").get("NumberOfElements")) for u in g.findall("Grid"))
+             for g in steps])
+
+
 def test_restart_continues_exactly_as_the_uninterrupted_run(tmp_path):
     """0.06 s in one run, against 0.04 s, then --restart with time.end = 0.06."""
     full, part = tmp_path / "full", tmp_path / "part"
@@ -59,10 +67,11 @@ def test_restart_continues_exactly_as_the_uninterrupted_run(tmp_path):
     _same_results(full, part)
     s = json.loads((part / "summary.json").read_text())
     assert s["provenance"]["restarted_from"]["step"] == 80 and s["steps"] == 120
-    # the parcels' XDMF series holds each snapshot once, in time order
-    grids = ET.parse(part / "parcels.xdmf").getroot().findall(".//Grid/Grid")
-    times = [float(g.find("Time").get("Value")) for g in grids]
+    # the parcels' XDMF series holds each snapshot once, in time order, with the parcels of
+    # the uninterrupted run's snapshot at the same time
+    times, counts = _parcel_series(part)
     assert len(times) == 4 and times == sorted(times)          # t = dt, 0.02, 0.04, 0.06
+    assert (times, counts) == _parcel_series(full)
 
 
 @pytest.mark.mpi
@@ -82,6 +91,8 @@ def test_restart_on_two_ranks(tmp_path):
     assert fempic(*_set(*TINY, "time.end=0.04"), "--out", str(part))[0] == 0
     assert fempic(*_set(*TINY, "time.end=0.06"), "--restart", str(part))[0] == 0
     _same_results(full, part)
+    assert _parcel_series(part) == _parcel_series(full)
+    assert sorted(p.name for p in (part / "parcels").iterdir()) == ["rank0000.h5", "rank0001.h5"]
     # a 2-rank checkpoint is refused on one rank, naming the rank count
     code = main(["run", str(SMALL), *_set(*TINY, "time.end=0.08"), "--restart", str(part)])
     assert code == 2
@@ -150,11 +161,19 @@ def test_outputs_a_user_picks_up(tmp_path):
     import h5py
     for f in ("fields.xdmf", "particles_mean.xdmf", "parcels.xdmf"):
         ET.parse(out / f)
-    grids = ET.parse(out / "parcels.xdmf").getroot().findall(".//Grid/Grid")
-    with h5py.File(out / "parcels.h5") as h5:
-        for k, g in enumerate(grids):
+    # parcels.xdmf: per snapshot one grid per rank, naming datasets of parcels/rank<r>.h5
+    # of the shapes it declares
+    steps = ET.parse(out / "parcels.xdmf").getroot().findall("Domain/Grid/Grid")
+    assert len(steps) == 3 and s["parcels"] > 0                # t = dt, 0.02, 0.04
+    for step in steps:
+        for g in step.findall("Grid"):
             n = int(g.find("Topology").get("NumberOfElements"))
-            assert h5[f"t{k}/x"].shape == (n, 3) and h5[f"t{k}/id"].shape == (n,)
+            for item in g.iter("DataItem"):
+                file, dset = item.text.strip().split(":")
+                with h5py.File(out / file) as h5:
+                    assert h5[dset].shape == tuple(int(d) for d in item.get("Dimensions").split())
+                    assert h5[dset].shape[0] == n
+    assert _parcel_series(out)[1][-1] == s["parcels"]          # the last snapshot: t_end
 
 
 def test_strict_stops_at_a_solve_that_does_not_converge(tmp_path, capsys):
