@@ -77,9 +77,10 @@ class Observer:
         self.mean_blocks = []             # [t_first, frames, sum eps_p, sum eps_p v_p] (nodal)
 
     def sample(self, sim: Simulation):
-        """One camera frame: all parcels gathered on rank 0 into the samplers, the over-packing
-        monitor (the unfiltered P1 deposit of eps_p, which no filter hides), the ledger, and
-        the mesh fields' block sums."""
+        """One camera frame: each rank's parcels binned there and the bins' sums reduced to
+        rank 0's samplers (no parcel leaves its rank), the over-packing monitor (the unfiltered
+        P1 deposit of eps_p, which no filter hides), the ledger, and the mesh fields' block
+        sums."""
         raw = sim.proj.eps_p(sim.parcels, lam=sim.barycentric(), filtered=False)
         raw = raw.x.array[:sim.proj.n_owned]
         self.packing_frames.append((sim.t, self.comm.allreduce(float(raw.max(initial=0.0)),
@@ -95,12 +96,17 @@ class Observer:
         blk[1] += 1
         blk[2] += sim.eps_p.x.array
         blk[3] += sim.gas.j_p.x.array
+        # each rank bins its own parcels; the bins' sums are reduced to rank 0
         p = sim.parcels
-        parts = self.comm.gather((p.x, p.v, p.volume()), root=0)
+        x, v, vol = p.x, p.v, p.volume()
+        sums = [self.profiles.sums(x, v, vol), self.field.sums(x, v, vol)]
+        flat = np.concatenate([a.ravel() for a in sums])
+        total = np.empty_like(flat) if self.comm.rank == 0 else None
+        self.comm.Reduce(flat, total, op=MPI.SUM, root=0)
         if self.comm.rank == 0:
-            x, v, vol = (np.concatenate([q[k] for q in parts]) for k in range(3))
-            self.profiles.add(x, v, vol, t=sim.t)
-            self.field.add(x, v, vol, t=sim.t)
+            n_prof = sums[0].size
+            self.profiles.add_sums(total[:n_prof].reshape(sums[0].shape), t=sim.t)
+            self.field.add_sums(total[n_prof:].reshape(sums[1].shape), t=sim.t)
 
     def over_packing(self, t0):
         """The over-packing monitor over the frames from t0 (the last frame if none)."""

@@ -64,6 +64,7 @@ from fempic.fem.locate import CellGeometry, Locator
 from fempic.gas import GasSolver
 from fempic.health import SolverHealth
 from fempic.particles.feed import SiloFeed
+from fempic.particles.fill import Lattice
 from fempic.particles.migration import migrate, migration_flags
 from fempic.particles.outlet import Discharge
 from fempic.particles.parcels import Parcels
@@ -170,7 +171,6 @@ class Simulation:
         self.friction = self.walls.side_friction
         self.g_eff = np.zeros(self.gdim)
         self.g_eff[1] = -G * (1.0 - case.gas.density / par.density)
-        self.rng = np.random.default_rng(par.seed + 7919 * comm.rank)
         self.parcels = Parcels(self.gdim, extra={"D": 1}, comm=comm)
         self.ledger = Ledger()
         self.area = geo.width * geo.depth
@@ -182,6 +182,7 @@ class Simulation:
                              (geo.height, geo.height + geo.feed_height), geo.depth,
                              par.eps_feed, self.v_parcel, max(case.mesh.size, 2 * d), self.gdim,
                              np.random.default_rng(par.seed + 1))
+        self.feed_comm = self._feed_group()
         self.phi = None
         self.fed = 0          # parcels fed by the silo so far (global)
         self._lam = None      # (positions array, their barycentric coordinates)
@@ -194,27 +195,112 @@ class Simulation:
         self.gas.roll_eps_g()
         self.timing["setup"] = _time.perf_counter() - t0
 
+    def _feed_group(self):
+        """The ranks whose owned cells reach into the feed band (their bounding boxes do), as
+        a communicator: they make the silo's new parcels and place them among themselves;
+        None on the other ranks."""
+        f, own = self.feed, self.cg.X[:self.cg.n_owned].reshape(-1, self.gdim)
+        pad = 1e-9 * (f.x1 - f.x0)
+        touches = bool(len(own)) and own[:, 1].max() >= f.y0 - pad and \
+            own[:, 1].min() <= f.y1 + pad
+        group = self.comm.Split(0 if touches else MPI.UNDEFINED, self.comm.rank)
+        return group if touches else None
+
     # -- initial state ---------------------------------------------------------------------
     def _fill(self):
-        """A jittered lattice at eps_init over the whole fluid (a lattice keeps Poisson noise
-        from over-packing cells at the start, as MPPICFoam also needed)."""
+        """The initial bed: the jittered lattice at eps_init over the whole fluid
+        (fempic.particles.fill), each rank making the points in its own cells, so that the bed
+        is the same parcel set on any number of ranks.  A point no rank's cells hold (in the
+        obstacle, outside the channel) is not a parcel."""
         geo, par = self.case.geometry, self.case.particles
-        x, v = np.zeros((0, self.gdim)), np.zeros((0, self.gdim))
-        if self.comm.rank == 0:
-            span = [(-geo.width / 2, geo.width / 2),
-                    (-geo.outlet_height, geo.height + geo.feed_height)]
-            if self.gdim == 2:
-                s = math.sqrt(self.v_parcel / (par.eps_init * geo.depth))
-            else:
-                s = (self.v_parcel / par.eps_init) ** (1.0 / 3.0)
-                span.append((0.0, geo.depth))
-            axes = [lo + s * (np.arange(int((hi - lo) / s)) + 0.5) for lo, hi in span]
-            axes = [a + 0.5 * ((hi - lo) - s * a.size) for a, (lo, hi) in zip(axes, span)]
-            grid = np.meshgrid(*axes, indexing="ij")
-            x = np.stack([g.ravel() for g in grid], axis=1)
-            x += (self.rng.random(x.shape) - 0.5) * 0.2 * s
-            v = np.zeros_like(x)
-        self._inject(x, v, count_unclaimed_as_outside=True)
+        span = [(-geo.width / 2, geo.width / 2),
+                (-geo.outlet_height, geo.height + geo.feed_height)]
+        if self.gdim == 2:
+            s = math.sqrt(self.v_parcel / (par.eps_init * geo.depth))
+        else:
+            s = (self.v_parcel / par.eps_init) ** (1.0 / 3.0)
+            span.append((0.0, geo.depth))
+        lattice = Lattice(span, s, par.seed)
+        own = self.cg.X[:self.cg.n_owned].reshape(-1, self.gdim)
+        k, x = np.zeros(0, np.int64), np.zeros((0, self.gdim))
+        if len(own):
+            k, x = lattice.points(list(zip(own.min(axis=0), own.max(axis=0))))
+        cells = self.locator.locate(x, None)
+        owned = (cells >= 0) & (cells < self.cg.n_owned)
+        sure = np.zeros(len(x), bool)
+        idx = np.flatnonzero(owned)
+        sure[idx] = (self.locator.barycentric(x[idx], cells[idx]).min(axis=1) > self.EDGE)
+        # a point in a ghost cell or within EDGE of a facet may be in two ranks' cells: those
+        # few points are shared, and each goes to the lowest rank whose owned cell holds it
+        shared = (cells >= 0) & ~sure
+        k_pool, i_pool = np.unique(np.concatenate(self.comm.allgather(k[shared])),
+                                   return_index=True)
+        x_pool = np.concatenate(self.comm.allgather(x[shared])).reshape(-1, self.gdim)[i_pool]
+        sure &= ~np.isin(k, k_pool)
+        mine, pool_cells, _ = self._claim(x_pool, self.comm)
+        self._add_placed(np.concatenate([x[sure], x_pool[mine]]),
+                         np.zeros((int(sure.sum()) + int(mine.sum()), self.gdim)),
+                         np.concatenate([cells[sure], pool_cells[mine]]))
+
+    #: a point whose smallest barycentric coordinate in its cell is above EDGE is in no other
+    #: cell (the location tolerance is fempic.fem.locate.TOL = 1e-12)
+    EDGE = 1e-6
+
+    def _claim(self, x, comm):
+        """Points known identically on every rank of comm: each one's owner, the lowest rank of
+        comm whose owned cell holds it.  Returns (mine, cells, nobody): this rank's share, the
+        local cells, and the points no rank of comm holds."""
+        cells = self.locator.locate(x, None)
+        owned = (cells >= 0) & (cells < self.cg.n_owned)
+        claim = np.where(owned, comm.rank, comm.size).astype(np.int32)
+        best = np.empty_like(claim)
+        comm.Allreduce(claim, best, op=MPI.MIN)
+        return best == comm.rank, cells, best == comm.size
+
+    def _add_placed(self, x, v, cells):
+        """Add parcels already placed in this rank's owned cells, and book them (all ranks
+        call it); returns the number added over all ranks."""
+        par = self.case.particles
+        new = self.parcels.empty_like()
+        new.add(x, v, par.diameter, par.density, par.per_parcel,
+                cell=np.asarray(cells, np.int32))
+        n_new, kg = self.comm.allreduce(len(new)), self.comm.allreduce(float(new.mass().sum()))
+        self.ledger.inject(n_new, kg)
+        self.parcels.extend(new)
+        return n_new
+
+    def _feed_place(self, x, v):
+        """The silo's new parcels (the same candidates on every rank of the feed group, which
+        holds the ranks whose cells reach into the feed band; fempic.particles.feed): each goes
+        to the rank owning its cell.  A candidate within round-off of a wall or of the inlet,
+        held by no cell, is moved a little towards the band's centre and placed again; all
+        ranks call this.  Returns the number of parcels fed (over all ranks)."""
+        keep_x, keep_v, keep_c = [], [], []
+        left, replaced = 0, 0
+        if self.feed_comm is not None:
+            for attempt in range(4):
+                mine, cells, nobody = self._claim(x, self.feed_comm)
+                keep_x.append(x[mine])
+                keep_v.append(v[mine])
+                keep_c.append(cells[mine])
+                if attempt:
+                    replaced += int(len(x) - nobody.sum())
+                left = int(nobody.sum())
+                if not left or attempt == 3:
+                    break
+                x = self.feed.pull_inside(x[nobody], 1e-6 * 100.0 ** attempt)
+                v = v[nobody]
+        counts = np.array([left, replaced], dtype=np.int64)
+        self.comm.Allreduce(MPI.IN_PLACE, counts, op=MPI.MAX)
+        left, replaced = (int(c) for c in counts)
+        if left:
+            raise MassBalanceError(f"{left} fed parcels were placed outside the domain (and "
+                                   "still after moving them towards the feed band's centre)")
+        self.stats["feed_replaced"] += replaced
+        g = self.gdim
+        cat = (lambda a, shape: np.concatenate(a) if a else np.zeros(shape))
+        return self._add_placed(cat(keep_x, (0, g)), cat(keep_v, (0, g)),
+                                cat(keep_c, (0,)).astype(np.int32))
 
     def reset_parcels(self, x, v, count_unclaimed_as_outside=False):
         """Replace all parcels by new ones at x with velocities v (given on rank 0 or spread
@@ -264,17 +350,16 @@ class Simulation:
     def state(self) -> dict:
         """This rank's whole state as named numpy arrays: everything the next step reads
         (parcels, gas fields, the packing's and the frictional stress's warm starts, eps_p,
-        the random generators, the feed's carry, the ledger, the discharge record, the step
+        the feed's carry and random generator, the ledger, the discharge record, the step
         count).  With `load_state` on a Simulation of the same case, mesh and rank count, the
         steps that follow are those of the run it was taken from, bit for bit."""
-        from fempic.particles.feed import _rng_state
         out = {}
         for part in (self.parcels, self.gas, self.packing, self.frictional, self.feed,
                      self.discharge, self.health):
             out.update(part.state())
         out.update({
             "sim.t": np.array(self.t), "sim.nstep": np.array(self.nstep),
-            "sim.fed": np.array(self.fed), "sim.rng": _rng_state(self.rng),
+            "sim.fed": np.array(self.fed),
             "sim.eps_p": self.eps_p.x.array, "sim.phi_set": np.array(self.phi is not None),
             "sim.ledger": np.array([self.ledger.injected_n, self.ledger.injected_kg,
                                     self.ledger.exited_n, self.ledger.exited_kg]),
@@ -284,13 +369,11 @@ class Simulation:
 
     def load_state(self, state) -> None:
         """The state of `state()` (taken on the same rank of a run of the same case)."""
-        from fempic.particles.feed import _set_rng_state
         for part in (self.parcels, self.gas, self.packing, self.frictional, self.feed,
                      self.discharge, self.health):
             part.load_state(state)
         self.t, self.nstep, self.fed = (float(state["sim.t"]), int(state["sim.nstep"]),
                                         int(state["sim.fed"]))
-        _set_rng_state(self.rng, state["sim.rng"])
         self.eps_p.x.array[:] = state["sim.eps_p"]
         self.phi = self.packing.phi if bool(state["sim.phi_set"]) else None
         n_in, kg_in, n_out, kg_out = state["sim.ledger"]
@@ -375,8 +458,9 @@ class Simulation:
         p.v = v_star
         self._move(dt * v_star)
         budget = self.discharge.count["outlet"] - self.fed
-        xs, vs = self.feed.inject(p.x, p.v, p.volume(), self.comm, budget=budget)
-        self.fed += self._inject(xs, vs)
+        xs, vs = self.feed.inject(p.x, p.v, p.volume(), self.comm, budget=budget,
+                                  generate=self.feed_comm is not None)
+        self.fed += self._feed_place(xs, vs)
         self.timing["parcels"] += _time.perf_counter() - tic
         # implicit packing on the predicted volume fraction
         tic = _time.perf_counter()

@@ -4,8 +4,8 @@
 (20 mm x 40 mm channel, 5 mm feed and discharge sections, no obstacle, 6 mm orifice open,
 ~6350 parcels), runs N_STEPS steps (or argv[1]) and prints one JSON object on its last line
 (rank 0): the ranks, the global parcel count and mass at t = 0, m_dot over [T0, t_end] with
-its batch-means standard error (fempic.observe.observables.MassFluxMeter.summary), and the mass
-balance.
+its batch-means standard error (fempic.observe.observables.MassFluxMeter.summary), the sums of
+the initial parcels' positions and squared positions, and the mass balance.
 """
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 from mpi4py import MPI
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,12 +35,16 @@ def run(comm=MPI.COMM_WORLD, n_steps=N_STEPS):
     case = load_case(str(ROOT / "demos/cases/cylinder_small.toml"), OVERRIDES)
     sim = Simulation(case, comm=comm)
     b0 = sim.mass_balance()
+    # the bed's parcel set, order-free: sums of the positions and of their squares
+    x = sim.parcels.x
+    moments = comm.allreduce(np.concatenate([x.sum(axis=0), (x ** 2).sum(axis=0)]))
     tic = time.perf_counter()
     for _ in range(n_steps):
         sim.step()
     s = sim.discharge.meter.summary(T0, sim.t, n_batches=10)
     b = sim.mass_balance()
     return {"ranks": comm.size, "n0": b0["parcels"]["inside"], "kg0": b0["inside"],
+            "x_moments": moments.tolist(),
             "m_dot": s["mass_flux"], "m_dot_err": s["mass_flux_err"], "t_end": sim.t,
             "exited": b["parcels"]["exited"], "lost": b["parcels"]["lost"],
             "wall_s": time.perf_counter() - tic}

@@ -3,8 +3,10 @@
 tests/_mppic_mpi_run.py runs a reduced cylinder_small (20 mm x 40 mm, 6 mm orifice open, no
 obstacle, ~6350 parcels, 300 steps = 0.15 s) in this process (serial) and under
 `mpirun -n 2`.  References:
-- the initial fill is a deterministic jittered lattice made on rank 0 and distributed: the
-  global parcel count and mass at t = 0 must be identical;
+- the initial fill is a deterministic jittered lattice whose points each rank makes in its
+  own cells (fempic.particles.fill): the same parcel set on any rank count, so the global
+  parcel count at t = 0 must be identical, and the mass and the sums of the positions and
+  squared positions equal to round-off (the same numbers added in another order);
 - the discharge rate m_dot over [0.05 s, 0.15 s] (the flow is established from ~0.03 s) must
   agree within 3 %.  The two runs partition the mesh differently, so the parcel paths may
   diverge by round-off amplified by the granular flow's chaos: the runs are then two
@@ -47,6 +49,9 @@ def test_two_ranks_match_serial_discharge():
     assert serial["ranks"] == 1 and parallel["ranks"] == 2
     assert parallel["n0"] == serial["n0"]
     assert parallel["kg0"] == pytest.approx(serial["kg0"], rel=1e-12)   # sums in another order
+    # ~6e3 terms of at most 0.04 m (0.0016 m^2): round-off of the sum <= N eps max ~ 5e-14;
+    # one parcel more, less or elsewhere changes it by ~ the lattice spacing, 1e-3
+    assert parallel["x_moments"] == pytest.approx(serial["x_moments"], rel=0, abs=1e-10)
     assert serial["lost"] == 0 and parallel["lost"] == 0
     assert serial["exited"] > 3000          # a real discharge: m_dot from > 3000 parcels
     assert parallel["m_dot"] == pytest.approx(serial["m_dot"], rel=0.03)

@@ -14,17 +14,24 @@ import numpy as np
 from scipy import ndimage, stats
 
 
-def _bin_sample(x, v, vol, x0, dx, nx, y0, dy, ny):
-    """One sample on a (ny, nx) grid: sum(vol) and the vol-weighted mean (vx, vy), NaN if empty."""
+def bin_sums(x, v, vol, x0, dx, nx, y0, dy, ny):
+    """One sample's sums on a (ny, nx) grid, (3, ny, nx): sum(vol), sum(vol vx), sum(vol vy).
+
+    Sums, not means, so that each MPI rank bins its own parcels and the ranks' grids add up
+    (fempic.run.Observer reduces them): the sample is the same whichever rank holds a parcel."""
     x, v, vol = (np.asarray(a, float) for a in (x, v, vol))
     ix = np.floor((x[:, 0] - x0) / dx).astype(np.int64)
     iy = np.floor((x[:, 1] - y0) / dy).astype(np.int64)
     ok = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
     flat, w, n = iy[ok] * nx + ix[ok], vol[ok], nx * ny
-    s_vol = np.bincount(flat, w, n)
+    out = [np.bincount(flat, w, n)] + [np.bincount(flat, w * v[ok, c], n) for c in (0, 1)]
+    return np.stack(out).reshape(3, ny, nx)
+
+
+def _means(sums):
+    """(sum vol, vol-weighted mean vx, vy) of bin_sums' output; the means NaN in empty bins."""
     with np.errstate(invalid="ignore", divide="ignore"):
-        vx, vy = (np.bincount(flat, w * v[ok, c], n) / s_vol for c in (0, 1))
-    return s_vol.reshape(ny, nx), vx.reshape(ny, nx), vy.reshape(ny, nx)
+        return sums[0], sums[1] / sums[0], sums[2] / sums[0]
 
 
 def _positive(name, value):
@@ -55,12 +62,21 @@ class ProfileSampler:
         self.x = self.x0 + (np.arange(n) + 0.5) * self.bin_width
         self.t, self._samples = [], []      # per sample: (3, lines, bins) = sum vol, vx, vy
 
+    def sums(self, x, v, vol):
+        """One sample's bin sums (3, lines, bins) of these parcels (bin_sums per line); the
+        sums of the parcels on every rank, added, give the sample (add_sums)."""
+        return np.concatenate([bin_sums(x, v, vol, self.x0, self.bin_width, self.x.size,
+                                        y - self.band / 2, self.band, 1)
+                               for y in self.lines_y], axis=1)
+
+    def add_sums(self, sums, t=None):
+        """Accumulate one time sample given as the bin sums of all its parcels."""
+        self._samples.append(np.stack(_means(np.asarray(sums, float))))
+        self.t.append(float(len(self.t) if t is None else t))
+
     def add(self, x, v, vol, t=None):
         """Accumulate one time sample of parcel positions (N, 2|3), velocities, volumes."""
-        per_line = [_bin_sample(x, v, vol, self.x0, self.bin_width, self.x.size,
-                                y - self.band / 2, self.band, 1) for y in self.lines_y]
-        self._samples.append(np.concatenate(per_line, axis=1))
-        self.t.append(float(len(self.t) if t is None else t))
+        self.add_sums(self.sums(x, v, vol), t)
 
     def _stack(self, t_min):
         t = np.asarray(self.t)
@@ -118,9 +134,17 @@ class FieldSampler:
         self.block = int(block)
         self._blocks = []          # [t_first, n, sums (4, ny, nx): vol, vx mean, vy mean, n_valid]
 
+    def sums(self, x, v, vol):
+        """One sample's cell sums (3, ny, nx) of these parcels (bin_sums)."""
+        return bin_sums(x, v, vol, self.x0, self.dx, self.nx, self.y0, self.dy, self.ny)
+
     def add(self, x, v, vol, t=None):
-        s_vol, vx, vy = _bin_sample(x, v, vol, self.x0, self.dx, self.nx, self.y0, self.dy,
-                                    self.ny)
+        """Accumulate one time sample of parcel positions, velocities and volumes."""
+        self.add_sums(self.sums(x, v, vol), t)
+
+    def add_sums(self, sums, t=None):
+        """Accumulate one time sample given as the cell sums of all its parcels."""
+        s_vol, vx, vy = _means(np.asarray(sums, float))
         if not self._blocks or self._blocks[-1][1] >= self.block:
             t0 = float(sum(b[1] for b in self._blocks) if t is None else t)
             self._blocks.append([t0, 0, np.zeros((4, self.ny, self.nx))])

@@ -93,8 +93,11 @@ class SiloFeed:
             centre[2] = 0.5 * self.depth
         return x + fraction * (centre - x)
 
-    def inject(self, x, v, vol, comm, budget=None):
-        """Positions and velocities of the parcels to add on this rank (rank 0 injects all).
+    def inject(self, x, v, vol, comm, budget=None, generate=True):
+        """Positions and velocities of the parcels to add, the same on every rank that
+        generates them (every rank computes the same deficit, carry and random draws; a rank
+        whose cells do not reach the band passes generate=False and gets none, and its
+        generator is not advanced); all ranks of comm call this (the deficit is a reduction).
 
         budget: at most this many parcels in all (the silo replaces what was discharged; it
         does not push material into a bed that only compacts)."""
@@ -104,7 +107,7 @@ class SiloFeed:
         if budget is not None and n.sum() > budget:
             n = np.floor(n * (max(budget, 0) / n.sum())).astype(np.int64)
         self._carry = np.where(missing + self._carry > 0, want - n, 0.0)
-        if comm.rank != 0 or n.sum() == 0:
+        if not generate or n.sum() == 0:
             return np.zeros((0, self.gdim)), np.zeros((0, self.gdim))
         col = np.repeat(np.arange(self.ncol), n)
         # the new layer's thickness at eps_feed, laid under the inlet

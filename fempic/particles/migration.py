@@ -9,7 +9,10 @@ no known location here (dest == -2, e.g. injected parcels): the few such parcels
 every rank, each rank searches them in its owned cells, and the lowest rank that finds one takes
 it.  So every parcel ends on exactly one rank, in one of its owned cells; none is duplicated;
 one found by no rank is handed back in `MigrationResult.unclaimed` (the caller counts it lost).
-Buffers are the float64 rows of `Parcels.pack`, exchanged with alltoallv / allgather.
+Buffers are the float64 rows of `Parcels.pack`, exchanged with the neighbours only (an MPI
+distributed-graph communicator over the ranks whose cells touch this rank's: `neighbours`), or
+over the whole communicator in a round that has a parcel for another rank; the few parcels of
+unknown location are shared with allgather.
 """
 from __future__ import annotations
 
@@ -50,18 +53,49 @@ def migration_flags(parcels, cg):
     return res
 
 
-def _exchange(comm, rows, dest):
-    """alltoallv of float64 rows to ranks dest; returns the received rows."""
-    size, ncol = comm.size, rows.shape[1]
+def neighbours(cg, comm):
+    """The ranks this rank's cells touch (across a partition facet, or as ghost cells), made
+    symmetric, and the MPI distributed-graph communicator over them: a parcel that leaves a
+    rank's cells enters a neighbour's, so the migration exchanges with these ranks only.
+    Computed once per CellGeometry and communicator (collective)."""
+    cached = getattr(cg, "_neighbourhood", None)
+    if cached is not None and cached[0] is comm:
+        return cached[1], cached[2]
+    near = np.zeros(comm.size, np.int32)
+    near[cg.nbr_rank[cg.nbr_rank >= 0]] = 1
+    near[cg.cell_owner[cg.n_owned:]] = 1
+    near[comm.rank] = 0
+    near = np.maximum(near, np.asarray(comm.alltoall(near.tolist()), np.int32))
+    ranks = np.flatnonzero(near).astype(np.int32)
+    graph = comm.Create_dist_graph_adjacent(ranks.tolist(), ranks.tolist(), reorder=False)
+    cg._neighbourhood = (comm, ranks, graph)
+    return ranks, graph
+
+
+def _exchange(comm, rows, dest, graph=None, ranks=None):
+    """Float64 rows to ranks dest; returns the received rows.  With graph (the neighbourhood
+    communicator over `ranks`, every dest among them): neighbour all-to-all, messages to
+    and from the neighbours only; otherwise alltoallv over comm."""
+    ncol = rows.shape[1]
     order = np.argsort(dest, kind="stable")
     rows = np.ascontiguousarray(rows[order])
-    scount = np.bincount(dest, minlength=size).astype(np.int64)
-    rcount = np.asarray(comm.alltoall(scount.tolist()), dtype=np.int64)
-    sdispl = np.concatenate([[0], np.cumsum(scount)[:-1]]) * ncol
-    rdispl = np.concatenate([[0], np.cumsum(rcount)[:-1]]) * ncol
+    if graph is not None:
+        scount = np.bincount(np.searchsorted(ranks, dest), minlength=len(ranks)).astype(np.int64)
+        rcount = np.asarray(graph.neighbor_alltoall(scount.tolist()), dtype=np.int64)
+        link = graph
+    else:
+        scount = np.bincount(dest, minlength=comm.size).astype(np.int64)
+        rcount = np.asarray(comm.alltoall(scount.tolist()), dtype=np.int64)
+        link = comm
+    sdispl = np.concatenate([[0], np.cumsum(scount)[:-1]]).astype(np.int64) * ncol
+    rdispl = np.concatenate([[0], np.cumsum(rcount)[:-1]]).astype(np.int64) * ncol
     recv = np.empty((int(rcount.sum()), ncol))
-    comm.Alltoallv([rows, scount * ncol, sdispl, MPI.DOUBLE],
-                   [recv, rcount * ncol, rdispl, MPI.DOUBLE])
+    send_spec = [rows, scount * ncol, sdispl, MPI.DOUBLE]
+    recv_spec = [recv, rcount * ncol, rdispl, MPI.DOUBLE]
+    if graph is not None:
+        link.Neighbor_alltoallv(send_spec, recv_spec)
+    else:
+        link.Alltoallv(send_spec, recv_spec)
     return recv
 
 
@@ -81,9 +115,15 @@ def migrate(parcels, flags, cg, comm=None, walls=None, locator=None, max_rounds=
     sent = received = reverted = resumed = 0
     rounds = 0
     max_rounds = 2 * comm.size + 4 if max_rounds is None else max_rounds
+    ranks, graph = neighbours(cg, comm) if comm.size > 1 else (None, None)
     while comm.size > 1:
         send = (res.dest >= 0) & ~res.exited
-        if comm.allreduce(int(send.sum()), op=MPI.SUM) == 0:
+        # parcels to send, and those to a rank that is not a neighbour (then this round
+        # exchanges over the whole communicator)
+        far = send & ~np.isin(res.dest, ranks)
+        counts = np.array([send.sum(), far.sum()], dtype=np.int64)
+        comm.Allreduce(MPI.IN_PLACE, counts, op=MPI.SUM)
+        if counts[0] == 0:
             break
         if rounds == max_rounds:
             raise RuntimeError(f"migrate: parcels still moving after {max_rounds} rounds")
@@ -91,7 +131,8 @@ def migrate(parcels, flags, cg, comm=None, walls=None, locator=None, max_rounds=
         idx = np.flatnonzero(send)
         rows = np.hstack([parcels.pack(idx), res.dest_gid[idx, None].astype(np.float64),
                           res.resume[idx, None].astype(np.float64), res.x_from[idx]])
-        recv = _exchange(comm, rows, res.dest[idx])
+        recv = _exchange(comm, rows, res.dest[idx], *((graph, ranks) if counts[1] == 0
+                                                      else (None, None)))
         parcels.remove(send)
         res = res.take(~send)
         sent += idx.size
