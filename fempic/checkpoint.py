@@ -8,11 +8,13 @@ the mesh).  It is written into ``checkpoint.tmp/`` (each file flushed to disk wi
 then replaces the old checkpoint by a rename: a run killed while writing leaves the previous
 checkpoint whole.
 
-Reading checks that the checkpoint fits: the same rank count and, on every rank, the same cells
-(the fingerprint), so that each rank's arrays line up with its dofs.
+Reading checks that the checkpoint fits: the same rank count, the same mesh file (its sha256,
+for a run from ``mesh.file``) and, on every rank, the same cells (the fingerprint), so that each
+rank's arrays line up with its dofs.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -22,7 +24,8 @@ import numpy as np
 
 from fempic.errors import CaseError
 
-__all__ = ["write_checkpoint", "read_checkpoint", "mesh_fingerprint", "CHECKPOINT"]
+__all__ = ["write_checkpoint", "read_checkpoint", "mesh_fingerprint", "mesh_record",
+           "file_sha256", "CHECKPOINT"]
 
 CHECKPOINT = "checkpoint"
 
@@ -33,6 +36,29 @@ def mesh_fingerprint(mesh) -> list[float]:
     x = mesh.geometry.x
     n_cells = mesh.topology.index_map(mesh.topology.dim).size_local
     return [float(n_cells), float(len(x)), float(x.sum()), float((x * x).sum())]
+
+
+def file_sha256(path) -> str:
+    """The sha256 of a file's bytes (hex)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def mesh_record(case, mesh, comm) -> dict:
+    """Which mesh a run has (summary.json's provenance.mesh; collective): "source" "file" (the
+    case's mesh.file, "file" its absolute path and "sha256" its bytes' hash) or "gmsh" (meshed
+    at the start from the case's geometry and mesh sizes; file and sha256 None), the global
+    numbers of cells and vertices, and each rank's :func:`mesh_fingerprint`."""
+    path = case.mesh.file or None
+    sha = comm.bcast(file_sha256(path) if path and comm.rank == 0 else None, root=0)
+    tdim = mesh.topology.dim
+    return {"source": "file" if path else "gmsh", "file": path, "sha256": sha,
+            "cells": int(mesh.topology.index_map(tdim).size_global),
+            "vertices": int(mesh.topology.index_map(0).size_global),
+            "fingerprints": comm.allgather(mesh_fingerprint(mesh))}
 
 
 def _fsync_write(path: Path, write) -> None:
@@ -68,9 +94,10 @@ def write_checkpoint(run_dir, state: dict, meta: dict, comm) -> Path:
     return final
 
 
-def read_checkpoint(run_dir, comm, fingerprint) -> tuple[dict, dict]:
+def read_checkpoint(run_dir, comm, fingerprint, mesh=None) -> tuple[dict, dict]:
     """(this rank's state, the checkpoint's meta) of ``run_dir``'s checkpoint; CaseError when
-    there is none, or when it was written on another number of ranks or another mesh."""
+    there is none, or when it was written on another number of ranks or another mesh (another
+    mesh file: ``mesh``, the run's :func:`mesh_record`, and the checkpoint's differ in sha256)."""
     path = Path(run_dir) / CHECKPOINT
     meta_file = path / "checkpoint.json"
     if not meta_file.is_file():
@@ -82,11 +109,18 @@ def read_checkpoint(run_dir, comm, fingerprint) -> tuple[dict, dict]:
         raise CaseError(f"--restart {run_dir}: the checkpoint was written on {meta['ranks']} "
                         f"rank(s); run it on {meta['ranks']} (mpirun -n {meta['ranks']}), not "
                         f"{comm.size}")
+    saved = meta.get("mesh") or {}
+    if mesh is not None and saved.get("sha256") and mesh.get("sha256") and \
+            saved["sha256"] != mesh["sha256"]:
+        raise CaseError(f"--restart {run_dir}: mesh.file = {json.dumps(mesh['file'])} (sha256 "
+                        f"{mesh['sha256'][:12]}...) is not the checkpoint's mesh, "
+                        f"{json.dumps(saved.get('file'))} (sha256 {saved['sha256'][:12]}...); "
+                        "a restart continues on the checkpoint's mesh")
     mine = meta["fingerprints"][comm.rank]
     ok = comm.allreduce(int(np.allclose(mine, fingerprint, rtol=1e-12, atol=0.0)))
     if ok != comm.size:
         raise CaseError(f"--restart {run_dir}: the mesh differs from the checkpoint's (another "
-                        "geometry, mesh size or partition)")
+                        "geometry, mesh size, mesh file or partition)")
     with np.load(path / f"rank{comm.rank}.npz", allow_pickle=False) as data:
         state = {k: data[k] for k in data.files}
     return state, meta

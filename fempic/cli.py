@@ -3,7 +3,7 @@
     fempic check CASE.toml [--set K=V ...] [--effect NAME=VALUE ...] [--measured DATA ...]
                  [--print]
     fempic mesh [CASE.toml] [--set K=V ...] -o FILE.msh
-    fempic run CASE.toml [--set K=V ...] [--out DIR]
+    fempic run CASE.toml [--set K=V ...] [--mesh FILE.msh] [--out DIR]
     fempic synthesize CASE.toml [--effect NAME=VALUE ...] [--set K=V ...] [--noise REL]
                       [--seed N] -o DATA.csv
     fempic compare CASE.toml --measured DATA.csv [--set K=V ...] [--out DIR]
@@ -24,6 +24,8 @@ here; the other commands dispatch to the modules that implement them, with the p
     args.case        the validated fempic.case.Case (overrides applied)
     args.case_path   the case file as given (str), or None
     args.overrides   the raw `--set` strings, in order
+    args.mesh        `--mesh FILE.msh` (pathlib.Path) or None (not `mesh`); in args.case as
+                     mesh.file
     args.out         output directory (pathlib.Path; commands that write a directory)
 
 and per command (see each sub-parser's help): run -> fempic.run.run_case(case, out_dir);
@@ -123,7 +125,8 @@ def _positive_float(text: str) -> float:
     return v
 
 
-def _add_common(p: argparse.ArgumentParser, case_required: bool = True, out: bool = True):
+def _add_common(p: argparse.ArgumentParser, case_required: bool = True, out: bool = True,
+                mesh: bool = True):
     if case_required:
         p.add_argument("case", metavar="CASE.toml", help="case file (TOML)")
     else:
@@ -132,6 +135,11 @@ def _add_common(p: argparse.ArgumentParser, case_required: bool = True, out: boo
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V",
                    help="override a case key by its dotted path, e.g. --set stress.p_s=8 "
                         "(V is a TOML value; a bare word is a string); repeatable")
+    if mesh:
+        p.add_argument("--mesh", type=Path, default=None, metavar="FILE.msh",
+                       help="read the mesh from FILE.msh (made by `fempic mesh`) instead of "
+                            "meshing with gmsh: the same as --set mesh.file=FILE.msh, after "
+                            "the other --set (a relative path is the current directory's)")
     if out:
         p.add_argument("--out", type=Path, default=None, metavar="DIR",
                        help="output directory (default: results/<case name>[-<command>])")
@@ -163,8 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "obstacle in a quasi-2D channel.")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
-    p = sub.add_parser("check", help="read and validate a case (with --set), effects and "
-                                     "measured data without running anything: exit 0 or 2")
+    p = sub.add_parser("check", help="read and validate a case (with --set), its mesh file, "
+                                     "effects and measured data without running anything: "
+                                     "exit 0 or 2")
     _add_common(p, out=False)
     p.add_argument("--effect", dest="effect", action="append", default=[],
                    metavar="NAME=VALUE", help="an effect to check, as for synthesize")
@@ -173,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="print the case as it would run, every key (TOML)")
 
     p = sub.add_parser("mesh", help="mesh the case's geometry (meshes/channel.geo via gmsh)")
-    _add_common(p, case_required=False, out=False)
+    _add_common(p, case_required=False, out=False, mesh=False)
     p.add_argument("-o", "--output", type=Path, required=True, metavar="FILE.msh",
                    help="the .msh file to write")
 
@@ -277,7 +286,11 @@ def _default_out(args) -> Path:
 def _cmd_mesh(args) -> int:
     from fempic.fem.geometry import write_msh
     path = write_msh(args.case, args.output, verbose=args.verbose)
-    print(f"wrote {path} (dim {args.case.geometry.dim}, obstacle {args.case.obstacle.shape})")
+    import shlex
+    again = " ".join(shlex.quote(a) for o in args.overrides for a in ("--set", o))
+    print(f"wrote {path} (dim {args.case.geometry.dim}, obstacle {args.case.obstacle.shape}); "
+          f"`fempic run {shlex.quote(str(args.case_path or 'CASE.toml'))} "
+          f"{again + ' ' if again else ''}--mesh {shlex.quote(str(path))}` runs on it")
     return 0
 
 
@@ -342,11 +355,16 @@ def _prepare(args):
     """Everything that reads the user's input, on every rank before anything runs: the case
     (with --set), the effects, the measured data.  Raises CaseError / MeasuredDataError."""
     args.case_path = args.case
-    args.case = load_case(args.case_path, args.overrides)
+    mesh = getattr(args, "mesh", None)
+    args.case = load_case(args.case_path, [*args.overrides, *(
+        [("mesh.file", str(mesh))] if mesh is not None else [])])
     if args.command in ("synthesize", "check"):
         args.effects = dict(_name_value(t, "--effect") for t in args.effect)
         from fempic.study.effects import split_effects
         split_effects(args.effects)
+    if args.command == "check" and args.case.mesh.file:
+        from fempic.fem.geometry import check_mesh_file
+        check_mesh_file(args.case)
     args.measured_data = _measured_data(args)
     if hasattr(args, "out") and args.command != "mesh":
         args.out_given = args.out

@@ -27,7 +27,8 @@ import numpy as np
 from mpi4py import MPI
 
 from fempic.case import Case, CaseError, case_to_dict, case_to_toml
-from fempic.checkpoint import CHECKPOINT, mesh_fingerprint, read_checkpoint, write_checkpoint
+from fempic.checkpoint import (CHECKPOINT, mesh_fingerprint, mesh_record, read_checkpoint,
+                               write_checkpoint)
 from fempic.errors import RunInterrupted, SolverError
 from fempic.observe import observables as obs
 from fempic.observe.output import FieldWriter, ParcelSeriesWriter, write_json
@@ -261,12 +262,18 @@ def _prepare_out(out: Path, comm, overwrite: bool, restart: bool):
     comm.barrier()
 
 
-def _restart_case(case: Case, meta: Mapping, run_dir) -> None:
+def _restart_case(case: Case, meta: Mapping, run_dir, mesh: Mapping | None = None) -> None:
     """The case of a restart must be the checkpoint's but for RESTART_KEYS and the solver
-    options (a run stopped by a solve that failed continues with other settings)."""
+    options (a run stopped by a solve that failed continues with other settings); mesh.file
+    may name another path to the checkpoint's mesh file (the same sha256: ``mesh``, the run's
+    mesh_record, against the checkpoint's)."""
     from fempic.case import case_from_dict
     import tomllib
-    saved = case_from_dict(tomllib.loads(meta["case_toml"]))
+    data = tomllib.loads(meta["case_toml"])
+    saved_sha = (meta.get("mesh") or {}).get("sha256")
+    if saved_sha and mesh is not None and mesh.get("sha256") == saved_sha:
+        data.setdefault("mesh", {})["file"] = case.mesh.file     # the same bytes
+    saved = case_from_dict(data)
     a, b = case_to_dict(saved), case_to_dict(case)
     differ = [f"{s}.{k}" for s in a for k in set(a[s]) | set(b[s])
               if a[s].get(k) != b[s].get(k) and f"{s}.{k}" not in RESTART_KEYS
@@ -325,10 +332,12 @@ def run_case(case: Case, out_dir=None, comm=MPI.COMM_WORLD, progress=True, write
     sim = Simulation(case, comm)
     observer = Observer(case, comm)
     prov = provenance(comm, argv)
+    prov["mesh"] = mesh_record(case, sim.domain.mesh, comm)
     state = None
     if restart is not None:
-        state, meta = read_checkpoint(restart, comm, mesh_fingerprint(sim.domain.mesh))
-        _restart_case(case, meta, restart)
+        state, meta = read_checkpoint(restart, comm, mesh_fingerprint(sim.domain.mesh),
+                                      mesh=prov["mesh"])
+        _restart_case(case, meta, restart, prov["mesh"])
         sim.load_state(state)
         observer.load_state(state)
         prov["restarted_from"] = {"dir": str(restart), "step": meta["step"], "t": meta["t"]}
@@ -359,7 +368,8 @@ def run_case(case: Case, out_dir=None, comm=MPI.COMM_WORLD, progress=True, write
         st = {**sim.state(), **observer.state(), "run.next_out": np.array(next_out),
               "run.next_checkpoint": np.array(next_ckpt)}
         meta = {"step": sim.nstep, "t": sim.t, "case_toml": case_to_toml(case),
-                "fingerprint": mesh_fingerprint(sim.domain.mesh)}
+                "fingerprint": mesh_fingerprint(sim.domain.mesh),
+                "mesh": {k: prov["mesh"][k] for k in ("source", "file", "sha256")}}
         path = write_checkpoint(out, st, meta, comm)
         sim.gas.renew_solvers()          # the continued run's solvers are new too
         last["checkpoint"] = path

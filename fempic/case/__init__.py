@@ -23,15 +23,16 @@ from fempic.case.io import (apply_overrides, case_to_dict, case_to_toml, get_val
                             parse_override)
 from fempic.case.schema import (MODEL_SECTIONS, SECTIONS, SOLVER_BLOCKS, Case, Geometry, Mesh,
                                 ModelSection, Observe, Obstacle, Output, Particles, Solver, Time)
-from fempic.case.validation import (SHAPES, case_from_dict, check_geometry, default_lines_y,
-                                    obstacle_half_extent)
+from fempic.case.validation import (SHAPES, case_from_dict, check_geometry, check_study_keys,
+                                    default_lines_y, obstacle_half_extent)
 from fempic.errors import CaseError
 
 __all__ = ["CaseError", "Case", "ModelSection", "Geometry", "Obstacle", "Mesh", "Particles",
            "Time", "Observe", "Output", "Solver", "SECTIONS", "MODEL_SECTIONS",
            "SOLVER_BLOCKS", "SHAPES", "load_case", "apply_overrides", "parse_override",
            "case_from_dict", "case_to_dict", "case_to_toml", "get_value", "default_lines_y",
-           "check_geometry", "obstacle_half_extent", "shipped_case", "SHIPPED_CASES"]
+           "check_geometry", "check_study_keys", "obstacle_half_extent", "shipped_case",
+           "SHIPPED_CASES"]
 
 #: the case files shipped with fempic (also at demos/cases/)
 SHIPPED_CASES = ("cylinder", "cylinder_small", "dem_plate")

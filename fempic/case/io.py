@@ -5,6 +5,10 @@ overrides to its raw tables and validates the result.  ``case_to_toml(case)`` wr
 explicitly, defaults filled in, so the file a run writes is the case as it ran and loads back
 to an equal Case.
 
+A path in a case file (``mesh.file``) is relative to the case file's folder, one in an override
+relative to the current directory; the Case holds it absolute, so the TOML written back runs
+from anywhere.
+
 An override ``section.model=NAME`` that changes a family's model keeps only the coefficients
 that the new model declares too (``--set damping.model=none`` on a case with relaxation
 damping drops its restitution ``e``); a coefficient set explicitly after the switch is checked
@@ -16,6 +20,7 @@ import dataclasses
 import difflib
 import json
 import math
+import os
 import re
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -130,7 +135,17 @@ def load_case(path: str | Path | None = None, overrides: Sequence[str] | Mapping
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as e:
             raise CaseError(f"case file {str(p)!r} is not valid TOML: {e}") from None
+        _relative_to(data, p.parent)
     return case_from_dict(_apply_to_dict(data, overrides))
+
+
+def _relative_to(data: dict, folder: Path) -> None:
+    """A case file's relative mesh.file is taken from the case file's folder (made absolute
+    here; the overrides' and a dict's relative paths are the current directory's)."""
+    mesh = data.get("mesh")
+    f = mesh.get("file") if isinstance(mesh, dict) else None
+    if isinstance(f, str) and f and not Path(f).expanduser().is_absolute():
+        mesh["file"] = os.path.abspath(folder / f)
 
 
 def case_to_dict(case: Case) -> dict[str, dict[str, Any]]:

@@ -64,8 +64,15 @@ class Obstacle:
 
 @dataclass(frozen=True)
 class Mesh:
+    """The mesh: gmsh's element sizes, or a mesh file made once (the sizes are still read by
+    what else uses them: the feed's columns, the field cell's default)."""
     size: float = _positive(0.00333, "m", "target element size away from the obstacle")
     size_obstacle: float = _positive(0.0015, "m", "element size at the obstacle")
+    file: str = _spec("", kind="str",
+                      doc="a gmsh .msh file of this case's geometry (fempic mesh CASE -o "
+                          "FILE.msh) whose cells are used instead of meshing at the run's "
+                          "start; relative to the case file's folder (--set, --mesh: to the "
+                          "current directory); empty: gmsh meshes the geometry")
 
 
 @dataclass(frozen=True)

@@ -14,17 +14,18 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import os
 import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 from fempic.case.schema import (MODEL_SECTIONS, PLAIN_SECTIONS, SECTIONS, SOLVER_BLOCKS, Case,
-                                Geometry, Obstacle, Solver, model_section, spec_of)
+                                Geometry, Mesh, Obstacle, Solver, model_section, spec_of)
 from fempic.errors import CaseError
 from fempic.registry import format_value
 
 __all__ = ["case_from_dict", "build_section", "cross_checks", "check_geometry",
-           "default_lines_y", "obstacle_half_extent", "SHAPES"]
+           "check_study_keys", "default_lines_y", "obstacle_half_extent", "SHAPES"]
 
 #: obstacle.shape -> the .geo's `shape` number
 SHAPES: dict[str, int] = {"none": 0, "cylinder": 1, "plate": 2, "cube": 3}
@@ -186,6 +187,37 @@ def check_geometry(case: Case) -> None:
 _geometry_rules = check_geometry
 
 
+def _mesh_file(mesh: Mesh) -> Mesh:
+    """The [mesh] section with mesh.file an absolute path (a relative one is taken from the
+    current directory: load_case has already resolved a case file's own against its folder);
+    a CaseError naming the key when the file is not there."""
+    if not mesh.file:
+        return mesh
+    path = os.path.abspath(os.path.expanduser(mesh.file))
+    if not os.path.isfile(path):
+        where = "" if path == mesh.file else f" ({path})"
+        raise CaseError(f"mesh.file = {format_value(mesh.file)}: no such file{where}; make it "
+                        "with `fempic mesh CASE -o FILE.msh`, or leave mesh.file empty (gmsh "
+                        "meshes the geometry)")
+    return dataclasses.replace(mesh, file=path)
+
+
+def check_study_keys(case: Case, keys: Sequence[str], what: str) -> None:
+    """A study that varies ``keys`` cannot use a mesh file when one of them shapes the mesh
+    (the element sizes: the file's cells would stay the file's; a geometry key: the file
+    would no longer match the geometry).  CaseError naming the key and mesh.file."""
+    if not case.mesh.file:
+        return
+    for key in keys:
+        sizes = key in ("mesh.size", "mesh.size_obstacle")
+        if sizes or key.split(".", 1)[0] in ("geometry", "obstacle") or key == "outlet.width":
+            why = ("the file's cells do not follow the element sizes" if sizes else
+                   "the file holds one geometry, which the other values would not match")
+            raise CaseError(f"{what} varies {key} with mesh.file = {format_value(case.mesh.file)}"
+                            f": {why}; allowed: vary {key} without mesh.file (gmsh meshes each "
+                            "run)")
+
+
 def case_from_dict(data: Mapping[str, Any], check_geometry: bool = True) -> Case:
     """Build and validate a Case from nested TOML-like data; missing keys take defaults."""
     if not isinstance(data, Mapping):
@@ -208,6 +240,7 @@ def case_from_dict(data: Mapping[str, Any], check_geometry: bool = True) -> Case
         sections["observe"] = dataclasses.replace(
             sections["observe"],
             lines_y=default_lines_y(sections["obstacle"], sections["geometry"]))
+    sections["mesh"] = _mesh_file(sections["mesh"])
     case = Case(**sections)
     cross_checks(case)
     if check_geometry:

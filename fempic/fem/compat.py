@@ -27,6 +27,36 @@ def model_to_mesh(model, comm, rank=0, gdim=2):
     return gmshio.model_to_mesh(model, comm, rank, gdim=gdim)
 
 
+class MshReadError(ValueError):
+    """A .msh file that gmsh cannot read, or that ``read_msh``'s check refused (the message
+    says why; every rank raises it)."""
+
+
+def read_msh(filename, comm, rank=0, gdim=2, check=None):
+    """Read a gmsh .msh file on ``rank`` and distribute it -> (mesh, cell_tags, facet_tags).
+
+    What ``gmshio.read_from_msh(filename, comm, rank, gdim=gdim)`` does from dolfinx 0.6 on;
+    0.5.2's cannot run (it returns an undefined name on the reading rank and passes one to
+    model_to_mesh on the others: NameError).  gmsh must be initialised on ``rank``; the file
+    replaces its current model there.  ``check(gmsh)``, run on ``rank`` once the file is read,
+    returns why the file cannot be used (None: it can); that reason, or gmsh's failure to read
+    the file, is raised as MshReadError on every rank before anything is distributed."""
+    import gmsh
+    error = None
+    if comm.rank == rank:
+        try:
+            gmsh.clear()
+            gmsh.merge(str(filename))
+        except Exception as e:  # noqa: BLE001 - gmsh raises Exception; re-raised on every rank
+            error = f"gmsh cannot read it ({e})"
+        else:
+            error = check(gmsh) if check is not None else None
+    error = comm.bcast(error, root=rank)
+    if error is not None:
+        raise MshReadError(error)
+    return model_to_mesh(gmsh.model, comm, rank, gdim=gdim)
+
+
 def scalar_space(mesh, degree=1, family="CG"):
     return dolfinx.fem.FunctionSpace(mesh, (family, degree))
 

@@ -30,7 +30,7 @@ import math
 from pathlib import Path
 from typing import Callable
 
-from fempic.case import Case, CaseError, apply_overrides, get_value
+from fempic.case import Case, CaseError, apply_overrides, check_study_keys, get_value
 from fempic.errors import RunFailed
 from fempic.study.runner import attempt, label, runner, write_csv
 from fempic.study.sweep import measured_m_dot
@@ -60,6 +60,7 @@ def calibrate(case: Case, target: float, param: str = "outlet.width", x0: float 
     if not (isinstance(max_evals, int) and max_evals >= 1):
         raise CaseError(f"--max-evals = {max_evals!r}: allowed an integer >= 1")
     current = get_value(case, param)     # CaseError if the key does not exist
+    check_study_keys(case, [param], "--param")
     x0 = float(current if x0 is None else x0)
     if not x0 > 0:
         raise CaseError(f"{param} = {x0!r}: calibration searches log({param}); allowed > 0")

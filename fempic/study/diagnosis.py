@@ -63,7 +63,7 @@ import numpy as np
 from mpi4py import MPI
 
 from fempic.observe import observables as obs
-from fempic.case import CaseError, apply_overrides
+from fempic.case import CaseError, apply_overrides, check_study_keys
 from fempic.errors import RunFailed
 from fempic.study.effects import (EFFECTS, apply_effects, camera_sample, case_value,
                                   split_effects)
@@ -234,6 +234,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         if not isinstance(F, (int, float)) or not F > 1:
             raise CaseError(f"--resolution-check {F!r}: must be a number > 1 (the finer run "
                             "has mesh.size / F and time.dt / F)")
+        check_study_keys(case, ["mesh.size"], f"--resolution-check {F:g}")
         fine_job = (apply_overrides(case, {"mesh.size": case.mesh.size / F,
                                            "time.dt": case.time.dt / F}),
                     runs_dir / f"base_finer_{F:g}")

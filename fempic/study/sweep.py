@@ -23,7 +23,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from fempic.case import Case, CaseError, apply_overrides, get_value
+from fempic.case import Case, CaseError, apply_overrides, check_study_keys, get_value
 from fempic.observe import observables as obs
 from fempic.errors import RunFailed
 from fempic.study.runner import label, mid_line, run_many, write_csv
@@ -45,6 +45,7 @@ def sweep_cases(case: Case, param: str, values: Sequence[Any], out: Path
     if not values:
         raise CaseError(f"--values: give at least one value of {param}")
     get_value(case, param)          # CaseError if the key does not exist
+    check_study_keys(case, [param], "--param")
     return [(apply_overrides(case, {param: v}), Path(out) / label(param, v)) for v in values]
 
 
@@ -156,6 +157,7 @@ def sensitivity_cases(case: Case, params: Sequence[str], rel: float, out: Path):
     """Jobs: the base, the re-seeded base, and q (1 +- rel) per parameter (skipped sides noted)."""
     if not 0 < rel < 1:
         raise CaseError(f"--rel = {rel}: must be in (0, 1), e.g. 0.05 for +-5 %")
+    check_study_keys(case, params, "--params")
     out = Path(out)
     jobs = [("base", 0.0, case, out / "base"),
             ("reseed", 0.0, apply_overrides(case, {"particles.seed": case.particles.seed + 1}),
