@@ -190,6 +190,8 @@ class Simulation:
         self.stats = {"wall_hits": 0, "reverted": 0, "migrated": 0, "packing_iterations": 0,
                       "frictional_iterations": 0, "feed_replaced": 0}
         self.health = SolverHealth()
+        # this rank's migration traffic (benchmarks/scaling.py): parcels sent and received
+        self.traffic = {"parcels_sent": 0, "parcels_received": 0}
         self._fill()
         self.deposit_eps()
         self.gas.roll_eps_g()
@@ -535,6 +537,8 @@ class Simulation:
         p.x = p.x + dx
         res = self.walls.apply(p, x_old, self.locator)
         mig = migrate(p, res, self.cg, self.comm, walls=self.walls, locator=self.locator)
+        self.traffic["parcels_sent"] += mig.sent
+        self.traffic["parcels_received"] += mig.received
         # this step's counts over all ranks, in one reduction
         hits, reverted, sent, unclaimed = (int(c) for c in self.comm.allreduce(np.array(
             [res.info.get("wall_hits", 0), mig.reverted, mig.sent,

@@ -5,7 +5,8 @@
 ~6350 parcels), runs N_STEPS steps (or argv[1]) and prints one JSON object on its last line
 (rank 0): the ranks, the global parcel count and mass at t = 0, m_dot over [T0, t_end] with
 its batch-means standard error (fempic.observe.observables.MassFluxMeter.summary), the sums of
-the initial parcels' positions and squared positions, and the mass balance.
+the initial parcels' positions and squared positions, the particle volume in each profile bin
+and field cell of the camera's first frame, and the mass balance.
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from fempic.case import load_case  # noqa: E402
+from fempic.run import Observer  # noqa: E402
 from fempic.simulation import Simulation  # noqa: E402
 
 OVERRIDES = ["obstacle.shape=none", "outlet.model=orifice", "outlet.width=0.006",
@@ -38,13 +40,20 @@ def run(comm=MPI.COMM_WORLD, n_steps=N_STEPS):
     # the bed's parcel set, order-free: sums of the positions and of their squares
     x = sim.parcels.x
     moments = comm.allreduce(np.concatenate([x.sum(axis=0), (x ** 2).sum(axis=0)]))
+    # the camera's first frame, each rank binning its own parcels (fempic.run.Observer)
+    camera = Observer(case, comm)
+    camera.sample(sim)
+    frame = None
+    if comm.rank == 0:
+        frame = dict(profile_volume=np.nan_to_num(camera.profiles._samples[0][0]).ravel().tolist(),
+                     field_volume=camera.field._blocks[0][2][0].ravel().tolist())
     tic = time.perf_counter()
     for _ in range(n_steps):
         sim.step()
     s = sim.discharge.meter.summary(T0, sim.t, n_batches=10)
     b = sim.mass_balance()
     return {"ranks": comm.size, "n0": b0["parcels"]["inside"], "kg0": b0["inside"],
-            "x_moments": moments.tolist(),
+            "x_moments": moments.tolist(), "frame0": frame,
             "m_dot": s["mass_flux"], "m_dot_err": s["mass_flux_err"], "t_end": sim.t,
             "exited": b["parcels"]["exited"], "lost": b["parcels"]["lost"],
             "wall_s": time.perf_counter() - tic}

@@ -6,7 +6,9 @@ obstacle, ~6350 parcels, 300 steps = 0.15 s) in this process (serial) and under
 - the initial fill is a deterministic jittered lattice whose points each rank makes in its
   own cells (fempic.particles.fill): the same parcel set on any rank count, so the global
   parcel count at t = 0 must be identical, and the mass and the sums of the positions and
-  squared positions equal to round-off (the same numbers added in another order);
+  squared positions equal to round-off (the same numbers added in another order), and so
+  must the camera's first frame, which each rank bins from its own parcels before the bins'
+  sums are reduced;
 - the discharge rate m_dot over [0.05 s, 0.15 s] (the flow is established from ~0.03 s) must
   agree within 3 %.  The two runs partition the mesh differently, so the parcel paths may
   diverge by round-off amplified by the granular flow's chaos: the runs are then two
@@ -52,6 +54,12 @@ def test_two_ranks_match_serial_discharge():
     # ~6e3 terms of at most 0.04 m (0.0016 m^2): round-off of the sum <= N eps max ~ 5e-14;
     # one parcel more, less or elsewhere changes it by ~ the lattice spacing, 1e-3
     assert parallel["x_moments"] == pytest.approx(serial["x_moments"], rel=0, abs=1e-10)
+    # the camera's first frame, binned on each rank and reduced: the same particle volume in
+    # every bin and field cell (a bin holds <= a few hundred parcels of V_p ~ 1e-9 m^3: a
+    # parcel more or less changes it by >= 1e-9 m^3, round-off of the sum ~1e-22)
+    for key in ("profile_volume", "field_volume"):
+        assert parallel["frame0"][key] == pytest.approx(serial["frame0"][key], rel=1e-12,
+                                                       abs=1e-18)
     assert serial["lost"] == 0 and parallel["lost"] == 0
     assert serial["exited"] > 3000          # a real discharge: m_dot from > 3000 parcels
     assert parallel["m_dot"] == pytest.approx(serial["m_dot"], rel=0.03)
