@@ -321,13 +321,19 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     # 4. refine the best solver candidates with real runs
     order = sorted(cands, key=lambda n: results[n]["chi2"])[:max(0, refine)]
 
-    def one(n):
-        return _refine(n, results[n], case, pts, metric, runs_dir, run, max_runs, log, failed,
+    def one(n, sub=None):
+        how = run if sub is None else runs.runner(sub, reuse=True)
+        return _refine(n, results[n], case, pts, metric, runs_dir, how, max_runs, log, failed,
                        camera)
     if MPI.COMM_WORLD.size == 1:        # serial: the candidates' runs side by side (threads)
         from concurrent.futures import ThreadPoolExecutor
         with ThreadPoolExecutor(max_workers=runs.workers_for(len(order))) as pool:
             refined = list(pool.map(one, order))
+    elif batch_run is None:             # mpirun: each candidate refined by a group of ranks
+        refined = runs.spread(order, lambda n, sub: (one(n, sub), dict(failed)), log=log)
+        for _, f in refined:
+            failed.update(f)
+        refined = [r for r, _ in refined]
     else:
         refined = [one(n) for n in order]
     results.update(zip(order, refined))

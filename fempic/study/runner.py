@@ -4,7 +4,9 @@ How the runs are executed (`run_many`, `runner`): serially launched (one MPI pro
 go to min(os.cpu_count(), n) worker processes at a time, each a `python` process started fresh
 with its own MPI singleton (MPI.COMM_WORLD of size 1, so MPI is never forked) and kept for the
 study's next run (the imports, meshing library and compiled kernels loaded once); under
-`mpirun -n N` they run one after the other in this process on all N ranks.  Each run directory
+`mpirun -n N` the ranks are split into groups (`spread`: comm.Split), each group making its
+share of the runs on its ranks, so that N runs go at once on N ranks (FEMPIC_RANKS_PER_RUN
+ranks per run if set).  Each run directory
 keeps the record `cached` reads (case.toml and study_run.json), so a study that is interrupted
 or extended does not repeat work.
 
@@ -34,7 +36,8 @@ import numpy as np
 from fempic.case import Case, CaseError, apply_overrides, case_to_toml
 from fempic.errors import MassBalanceError, RunFailed, SolverError
 
-__all__ = ["run_summary", "read_profile", "run_one", "run_many", "runner", "cached",
+__all__ = ["run_summary", "read_profile", "run_one", "run_many", "runner", "cached", "spread",
+           "ranks_per_run",
            "workers_for", "write_csv", "label", "mid_line", "attempt", "RETRY_SEED_OFFSET"]
 
 #: a failed run is made once more with particles.seed + this
@@ -247,6 +250,55 @@ def workers_for(n_runs: int, comm_size: int = 1) -> int:
     return max(1, min(cap, n_runs))
 
 
+def ranks_per_run(n_runs: int, comm_size: int) -> int:
+    """Ranks of one mpirun that make one run of a study: env FEMPIC_RANKS_PER_RUN, else 1 when
+    there are at least as many runs as ranks (a run on one rank costs its serial time, two
+    at once on two cores each keep it: docs/performance.md, "Scaling"), else the ranks shared
+    out over the runs."""
+    env = int(os.environ.get("FEMPIC_RANKS_PER_RUN", "0") or 0)
+    if env < 0:
+        raise CaseError(f"FEMPIC_RANKS_PER_RUN = {env}: must be a whole number >= 1 (0 or unset: "
+                        "chosen from the runs and ranks)")
+    return env or max(1, comm_size // max(1, n_runs))
+
+
+def spread(tasks: Sequence, fn: Callable[[Any, Any], Any], comm=None,
+           log: Callable[[str], None] = print) -> list:
+    """fn(task, sub) for every task, the tasks spread over groups of the ranks of comm (one
+    mpirun): comm.Split into G = min(tasks, ranks // ranks_per_run) groups of near-equal size,
+    group g taking tasks g, g + G, ...; each task's result (rank 0 of its group) is shared
+    with every rank, in the order of the tasks.  fn must communicate over sub only.  An
+    exception in one group ends that group's share; when all groups are done it is raised on
+    every rank.  With one group: fn(task, comm) for each task in order."""
+    from mpi4py import MPI
+    comm = MPI.COMM_WORLD if comm is None else comm
+    n = len(tasks)
+    R = ranks_per_run(n, comm.size)
+    G = max(1, min(n, comm.size // R))
+    if G == 1:
+        return [fn(t, comm) for t in tasks]
+    color = comm.rank * G // comm.size
+    sub = comm.Split(color, comm.rank)
+    if comm.rank == 0:
+        log(f"{n} runs, {G} at a time (groups of {comm.size // G}-{-(-comm.size // G)} of the "
+            f"{comm.size} ranks)")
+    done, error = {}, None
+    try:
+        for k in range(color, n, G):
+            done[k] = fn(tasks[k], sub)
+    except Exception as e:                  # raised on every rank below, after the others
+        error = e
+    parts = comm.allgather((done, error) if sub.rank == 0 else ({}, None))
+    sub.Free()
+    for _, e in parts:
+        if e is not None:
+            raise e
+    out = {}
+    for d, _ in parts:
+        out.update(d)
+    return [out[k] for k in range(n)]
+
+
 def run_many(jobs: Sequence[tuple[Case, Path]], comm=None, log: Callable[[str], None] = print,
              run: Callable[[Case, Path], dict] | None = None, tolerate: bool = False,
              reuse: bool = False) -> list[dict]:
@@ -265,15 +317,18 @@ def run_many(jobs: Sequence[tuple[Case, Path]], comm=None, log: Callable[[str], 
             out[k] = r
         return out
     n = 1 if run is not None else workers_for(len(jobs), comm.size)
-    if run is None:
-        run = (lambda c, d: run_one(c, d, comm)) if n == 1 else _run_subprocess
+    given = run
 
-    def one(job):
+    def one(job, sub=comm):
         case, d = job
-        if n == 1 and comm.rank == 0:
-            log(f"run {d} on {comm.size} rank(s)")
+        if given is not None:
+            do = given
+        else:
+            do = (lambda c, dd: run_one(c, dd, sub)) if n == 1 else _run_subprocess
+        if n == 1 and sub.rank == 0:
+            log(f"run {d} on {sub.size} rank(s)")
         try:
-            res = attempt(case, d, run, log)
+            res = attempt(case, d, do, log)
         except RunFailed as e:
             if not tolerate:
                 raise
@@ -282,7 +337,9 @@ def run_many(jobs: Sequence[tuple[Case, Path]], comm=None, log: Callable[[str], 
         if n > 1:
             log(f"  done {d}: m_dot = {res['m_dot']:.4g} kg/(m^2 s), k = {res['k']:.3g}")
         return res
-    if n == 1:              # under mpirun, a single run / core, or a given run: in order
+    if given is None and comm.size > 1:     # under mpirun: groups of ranks, side by side
+        return spread(jobs, one, comm, log)
+    if n == 1:              # a single run / core, or a given run: in order
         return [one(j) for j in jobs]
     log(f"{len(jobs)} runs, {n} at a time (worker processes)")
     with ThreadPoolExecutor(max_workers=n) as pool:
@@ -302,7 +359,7 @@ def cached(case: Case, run_dir) -> dict | None:
 
 def runner(comm=None, reuse=False) -> Callable[[Case, Path], dict]:
     """run(case, run_dir) -> run_summary: in a worker process when launched serially (so several
-    can run at once from threads), here on all ranks under mpirun.  reuse=True returns an
+    can run at once from threads), here on the ranks of comm under mpirun.  reuse=True returns an
     earlier run of the same case in the same directory (`cached`) instead of running it."""
     from mpi4py import MPI
     comm = MPI.COMM_WORLD if comm is None else comm
@@ -313,7 +370,10 @@ def runner(comm=None, reuse=False) -> Callable[[Case, Path], dict]:
             hit = comm.bcast(cached(case, d) if comm.rank == 0 else None, root=0)
             if hit is not None:
                 return hit
-        return run_one(case, d, comm) if comm.size > 1 else _run_subprocess(case, d)
+        # launched serially: a worker process; under mpirun (comm may be a group of its
+        # ranks): here, on comm's ranks
+        serial = MPI.COMM_WORLD.size == 1
+        return _run_subprocess(case, d) if serial else run_one(case, d, comm)
     return run
 
 
