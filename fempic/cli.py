@@ -232,6 +232,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the base case once more with mesh.size / F and time.dt / F and "
                         "count the difference, the model's discretisation error, out of every "
                         "candidate's fit (F > 1; default: no such run)")
+    p.add_argument("--ensemble", type=_ensemble_arg, default="auto", metavar="auto|K",
+                   help="seed ensemble per model evaluation: auto (default: as many runs as "
+                        "bring the simulation's point noise below the data's vy_err, at most "
+                        "--max-members) or K runs")
+    p.add_argument("--max-members", type=int, default=8, metavar="K",
+                   help="the largest ensemble --ensemble auto makes (default 8)")
     p.add_argument("--max-causes", type=int, default=1, metavar="N",
                    help="set the cause at its fitted value and diagnose again, until no cause "
                         "or N causes (default 1)")
@@ -281,6 +287,19 @@ def _default_out(args) -> Path:
     stem = Path(args.case_path).stem if args.case_path else "cylinder"
     suffix = "" if args.command == "run" else f"-{args.command}"
     return Path("results") / f"{stem}{suffix}"
+
+
+def _ensemble_arg(text):
+    """--ensemble: "auto" or a whole number >= 1."""
+    if text == "auto":
+        return text
+    try:
+        k = int(text)
+    except ValueError:
+        k = 0
+    if k < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: allowed: auto or a whole number >= 1")
+    return k
 
 
 def _cmd_mesh(args) -> int:

@@ -532,3 +532,70 @@ def test_candidates_follow_the_case():
         diagnosis.diagnose(case, data, "/nonexistent", names=["obstacle_friction"])
     with pytest.raises(CaseError, match="--max-runs -1"):
         diagnosis.diagnose(case, data, "/nonexistent", max_runs=-1)
+
+
+def test_a_seed_ensemble_is_the_mean_of_its_members(tmp_path):
+    """runner.combine: the ensemble's profiles.csv is the members' mean per bin (a bin empty in
+    one member averages the others), m_dot the mean and m_dot_err the error of the mean,
+    sqrt(sum err_k^2) / K; the reference is numpy's arithmetic on the members' own numbers."""
+    from fempic.case import load_case
+    from fempic.observe.measured import read_measured
+    from fempic.study import runner
+    rng = np.random.default_rng(3)
+    x = np.linspace(-0.01, 0.01, 5)
+    vy = rng.normal(-0.2, 0.01, (3, 5))
+    vy[1, 2] = np.nan                                    # empty in member 1
+    sums = []
+    for k, (c, d) in enumerate(runner.member_jobs(load_case("demos/cases/cylinder_small.toml"),
+                                                  tmp_path / "base", 3)):
+        d.mkdir()
+        lines = ["y,x,vy,vx,eps_p,vy_std,n_samples"] + [
+            f"0.05,{xi!r},{v!r},0.0,0.5,0.001,10" for xi, v in zip(x, vy[k])]
+        (d / "profiles.csv").write_text("\n".join(lines) + "\n")
+        sums.append(dict(m_dot=300.0 + 10 * k, m_dot_err=2.0 + k, k=1.2, quasi_steady=True,
+                         lost_kg=0.0, parcels=100, wall_time_s=1.0, run_dir=str(d)))
+    assert [c.particles.seed for c, _ in runner.member_jobs(
+        load_case("demos/cases/cylinder_small.toml"), tmp_path / "base", 3)] == \
+        [1, 1 + runner.ENSEMBLE_SEED_STRIDE, 1 + 2 * runner.ENSEMBLE_SEED_STRIDE]
+    res = runner.combine(load_case("demos/cases/cylinder_small.toml"), tmp_path / "base", sums)
+    out = read_measured(Path(res["run_dir"]) / "profiles.csv").columns
+    assert Path(res["run_dir"]).name == "base.x3"
+    assert out["vy"] == pytest.approx(np.nanmean(vy, axis=0), rel=1e-14)
+    assert res["m_dot"] == pytest.approx(310.0) and res["k"] == pytest.approx(1.2)
+    assert res["m_dot_err"] == pytest.approx(np.sqrt(4 + 9 + 16) / 3)
+    assert res["members"] == [s["run_dir"] for s in sums]
+
+
+def test_a_noisy_model_is_averaged_over_a_seed_ensemble(hidden, tmp_path):
+    """Data more precise than one run (vy_err 0.1 % against the tiny case's run-to-run noise
+    s_sim ~ 1 %): `--ensemble auto` makes every model evaluation the mean of a seed ensemble,
+    here capped at 2 members, and records both noises: one run's, from the spread of the 4
+    members of the base and its re-seed, and the ensemble mean's, that / sqrt(2).  The check
+    that the members are independent realisations and that their mean is less noisy: the
+    difference of the two ensemble means, an estimate of its own, must agree with the mean's
+    noise within a factor 3: one pair of runs of this case estimates a run's noise anywhere
+    in 0.5-1.7x the mean over the 28 pairs of 8 runs (measured: 0.005-0.016, mean 0.0095;
+    the flow's run-to-run differences are smooth, few-mode), and the pooled estimate from 4
+    runs moves too; identical members would give a pooled noise of 0 and fail it.  Still
+    above the data's 0.1 %: the report says by how much."""
+    from fempic.study.effects import split_effects
+    case, data, out = hidden
+    rows = diagnosis.profile_rows(out / "truth" / "p_s=10")
+    m = data["p_s=10"].meta["mass_flux"]
+    cols, meta = diagnosis.camera_sample(rows, m, 0.001, np.random.default_rng(9),
+                                         camera=split_effects({"p_s": 10.0})[1])
+    precise = MeasuredData(meta=meta, columns=cols)
+    rep = diagnosis.diagnose(case, precise, tmp_path / "o", names=["p_s"], refine=0,
+                             max_runs=0, runs_dir=out / "runs", log=lambda s: None,
+                             max_members=2)
+    nz = rep["noise"]
+    print("\n", {k: nz[k] for k in ("s_sim_one_run", "s_sim", "s_sim_ensemble_pair",
+                                      "data_error", "members")})
+    assert nz["members"] == 2
+    assert nz["data_error"] == pytest.approx(0.001, rel=0.05)
+    assert nz["s_sim"] == pytest.approx(nz["s_sim_one_run"] / np.sqrt(2))
+    assert 1 / 3 < nz["s_sim_ensemble_pair"] / nz["s_sim"] < 3.0
+    assert not nz["s_sim_below_data"] and nz["s_sim_short_by"] > 1
+    assert rep["cause"] == "p_s"
+    assert (out / "runs" / "base.x2" / "profiles.csv").is_file()
+    assert "seed ensemble of 2 runs" in diagnosis.report_md(rep, "case.toml")

@@ -67,10 +67,10 @@ from fempic.case import CaseError, apply_overrides, check_study_keys
 from fempic.errors import RunFailed
 from fempic.study.effects import (EFFECTS, apply_effects, camera_sample, case_value,
                                   split_effects)
-from fempic.study.fit import (Metric, Model, Points, bracket, delta_detail, delta_of,
-                              interp_model, linear_fit, minimise_1d, model_minimum,
-                              nearest_line, profile_rows, profiles_of, response, sample, slope,
-                              stderr_of)
+from fempic.study.fit import (Metric, Model, Points, bracket, data_error, delta_detail,
+                              delta_of, interp_model, linear_fit, members_for, minimise_1d,
+                              model_minimum, nearest_line, profile_rows, profiles_of, response,
+                              s_sim_of, s_sim_pooled, sample, slope, stderr_of)
 from fempic.observe.measured import write_measured
 
 __all__ = ["apply_effects", "camera_sample", "compare", "diagnose", "diagnose_causes",
@@ -143,6 +143,7 @@ def compare_cmd(args):
 
 CAUSE_P = 0.01                  # a cause must beat chance at this level over all candidates
 CONFOUND_CHI2 = 3.841           # scipy.stats.chi2.ppf(0.95, 1): indistinguishable from the best
+MAX_MEMBERS = 8                 # the largest seed ensemble `--ensemble auto` makes of a model
 
 
 def correlation_length(case):
@@ -165,7 +166,7 @@ def solver_candidates(case, names=None):
 
 def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3, max_runs=4,
              runs_dir=None, log=print, camera=None, exclude=(), base_dirs=None, free=(),
-             resolution_check=None):
+             resolution_check=None, ensemble="auto", max_members=MAX_MEMBERS):
     """The diagnosis of `case` against `measured` (MeasuredData); runs go to runs_dir (default
     out/runs), where earlier runs of the same cases are reused.  run(case, dir) ->
     run_summary: how one case is run (default fempic.study.runner.runner(reuse=True), the first
@@ -180,8 +181,11 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     (``_direction`` of the diagnosis that named them; Metric.with_free); resolution_check: a
     factor F > 1: the base case is run once more with mesh.size / F and time.dt / F, and the
     difference of the two runs, the model's own discretisation error, is a free direction of
-    the metric (no candidate is credited for what a finer model would change).  Returns the
-    diagnosis.json dict (interfaces.md)."""
+    the metric (no candidate is credited for what a finer model would change); ensemble: the
+    seed ensemble each model evaluation averages, "auto" (`members_for`: as many members as
+    bring the simulation's point noise s_sim, measured on the base and its re-seed, below the
+    data's own error, at most max_members) or a number of members.  Returns the diagnosis.json
+    dict (interfaces.md)."""
     from fempic.study import runner as runs
     for what, v in (("--refine", refine), ("--max-runs", max_runs)):
         if not isinstance(v, int) or v < 0:
@@ -191,6 +195,10 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         if unknown:
             raise CaseError(f"--candidates {','.join(unknown)}: unknown; allowed: "
                             f"{', '.join(EFFECTS)}")
+    if not (ensemble == "auto" or (isinstance(ensemble, int) and ensemble >= 1)):
+        raise CaseError(f"--ensemble {ensemble!r}: must be auto or a whole number >= 1")
+    if not isinstance(max_members, int) or max_members < 1:
+        raise CaseError(f"--max-members {max_members!r}: must be a whole number >= 1")
     batch_run = run                         # None: the first batch in worker processes
     run = run or runs.runner(reuse=True)
     if MPI.COMM_WORLD.rank != 0:
@@ -251,6 +259,26 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         if "failed" in sums[k]:
             raise RunFailed(f"diagnose: the base case's run ({jobs[k][1]}) failed, so nothing "
                             f"can be compared: {sums[k]['failed']}", jobs[k][1])
+    # the simulation's noise against the data's own error: a seed ensemble for every model
+    # evaluation when one run is noisier than the data
+    one = [Model(sample(profiles_of(d), pts, camera), r["m_dot"])
+           for (_, d), r in zip(jobs[:2], sums[:2])]
+    s_single, s_data = s_sim_of(*one, pts), data_error(pts)
+    members = members_for(s_single, s_data, max_members) if ensemble == "auto" else ensemble
+    if members > 1:
+        log(f"diagnose: s_sim {s_single:.3g} of one run against the data's {s_data:.3g}: "
+            f"every model evaluation is a seed ensemble of {members} runs")
+        sums = runs.run_ensembles(jobs, members, log=log, run=batch_run, tolerate=True,
+                                  reuse=True)
+        for k in (0, 1):
+            if "failed" in sums[k]:
+                raise RunFailed(f"diagnose: the base case's ensemble ({jobs[k][1]}) failed: "
+                                f"{sums[k]['failed']}", jobs[k][1])
+    run = runs.ensemble_runner(run, members)
+
+    def prof(d):
+        """The profiles of a run's ensemble (the run itself for one member)."""
+        return profiles_of(runs.ensemble_dir(d, members))
     failed = {n: sums[2 + k]["failed"] for k, n in enumerate(cands) if "failed" in sums[2 + k]}
     for n in failed:
         log(f"diagnose: candidate {n} dropped, its probe run failed twice")
@@ -258,11 +286,18 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     jobs, sums = jobs[:2] + [jobs[2 + k] for k in keep], sums[:2] + [sums[2 + k] for k in keep]
     cands = {n: q for n, q in cands.items() if n not in failed}
     failed.update(invalid)
-    profs = [profiles_of(d) for _, d in jobs]
+    profs = [prof(d) for _, d in jobs]
     models = [Model(sample(pr, pts, camera), r["m_dot"]) for pr, r in zip(profs, sums)]
     base, reseed = models[0], models[1]
-    ok = np.isfinite(base.v) & np.isfinite(reseed.v) & (pts.v != 0)
-    s_sim = float(np.sqrt(np.mean(((base.v[ok] - reseed.v[ok]) / pts.v[ok]) ** 2) / 2))
+    s_sim = s_sim_of(base, reseed, pts)
+    s_pair = s_sim
+    if members > 1:
+        # one run's noise from the spread of all 2K members (many more realisations than one
+        # pair), and the ensemble mean's, s / sqrt(K)
+        groups = [[Model(sample(profiles_of(dd), pts, camera), 0.0)
+                   for _, dd in runs.member_jobs(c, d, members)] for c, d in jobs[:2]]
+        s_single = s_sim_pooled(groups, pts)
+        s_sim = s_single / math.sqrt(members)
     s_sim_m = abs(base.m_dot - reseed.m_dot) / math.sqrt(2) / (pts.m_dot or 1.0)
     m_err = sums[0].get("m_dot_err")
     s_level = (m_err / base.m_dot if m_err is not None and np.isfinite(m_err) and base.m_dot > 0
@@ -317,14 +352,15 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
                           evals=evals, u=u, refined=False, runs=1, far=a < 0,
                           dirs={u0: jobs[0][1], u1: jobs[2 + k][1]})
     _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_run, log,
-                   failed, camera, chi2_0, n_all=len(results))
+                   failed, camera, chi2_0, n_all=len(results), members=members)
     # 4. refine the best solver candidates with real runs
     order = sorted(cands, key=lambda n: results[n]["chi2"])[:max(0, refine)]
 
     def one(n, sub=None):
-        how = run if sub is None else runs.runner(sub, reuse=True)
+        how = run if sub is None else runs.ensemble_runner(runs.runner(sub, reuse=True),
+                                                           members, sub)
         return _refine(n, results[n], case, pts, metric, runs_dir, how, max_runs, log, failed,
-                       camera)
+                       camera, prof)
     if MPI.COMM_WORLD.size == 1:        # serial: the candidates' runs side by side (threads)
         from concurrent.futures import ThreadPoolExecutor
         with ThreadPoolExecutor(max_workers=runs.workers_for(len(order))) as pool:
@@ -373,7 +409,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
                 "uses the base case's seed noise alone")
             failed[f"{cause} (re-seeded)"] = str(err)
         else:
-            again = Model(sample(profiles_of(d), pts, camera), summ["m_dot"])
+            again = Model(sample(prof(d), pts, camera), summ["m_dot"])
             devs.append((metric.vec(again) - metric.vec(results[cause]["model"]))
                         / math.sqrt(2))
             best_dir = results[cause].get("dirs", {}).get(results[cause]["u"])
@@ -422,6 +458,11 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         base=dict(chi2=chi2_0, score=chi2_0 / max(1, n_fit), mass_flux=base.m_dot,
                   values={n: q for n, q in cands.items()}),
         noise=dict(s_sim=s_sim, s_sim_m_dot=s_sim_m, s_level=s_level, discretisation=disc,
+                   s_sim_one_run=s_single, s_sim_ensemble_pair=s_pair, data_error=s_data,
+                   members=members,
+                   s_sim_below_data=bool(s_data is None or s_sim <= s_data),
+                   s_sim_short_by=(None if s_data is None or s_sim <= s_data
+                                   else s_sim / s_data),
                    camera="vy_err column" if pts.err.any()
                    else "none given (vy_err absent): the simulation's noise only",
                    birge=birge),
@@ -437,6 +478,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
 
 
 POLISH_RUNS = 3        # at most this many runs of the causes' values after the last is named
+
 
 
 def diagnose_causes(case, measured, out, max_causes=1, runs_dir=None, log=print, **kw):
@@ -574,7 +616,7 @@ def _gain(base, after, pts):
 
 
 def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_run, log,
-                   failed, camera, chi2_0, n_all):
+                   failed, camera, chi2_0, n_all, members=1):
     """Step 3's second probe, on the far side: a candidate whose straight-line fit lands on
     the other side of the case value from its probe (the probe stepped away from the truth),
     and whose fit there would be a cause (chi^2 gain above chi2.isf(0.01 / N, 1)), gets a
@@ -604,13 +646,14 @@ def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_ru
     if not jobs:
         return
     log("diagnose: far-side probes for " + ", ".join(n for n, _ in who))
-    sums = runs.run_many(jobs, log=log, run=batch_run, tolerate=True, reuse=True)
+    sums = runs.run_ensembles(jobs, members, log=log, run=batch_run, tolerate=True, reuse=True)
     for (n, um), (_, d), summ in zip(who, jobs, sums):
         if "failed" in summ:
             failed[d.name] = summ["failed"]
             continue
         r, e = results[n], EFFECTS[n]
-        r["evals"] = sorted(r["evals"] + [(um, Model(sample(profiles_of(d), pts, camera),
+        r["evals"] = sorted(r["evals"] + [(um, Model(sample(profiles_of(
+            runs.ensemble_dir(d, members)), pts, camera),
                                                      summ["m_dot"]))], key=lambda t: t[0])
         r["dirs"][um] = d
         u, c2 = model_minimum(r["evals"], metric, *e.u_bounds())
@@ -618,7 +661,8 @@ def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_ru
                  runs=r["runs"] + 1)
 
 
-def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed, camera=None):
+def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed, camera=None,
+            prof=profiles_of):
     """Stage 3 for one solver candidate: runs at the piecewise-linear model's minimum.  A run
     that fails twice ends the refinement at the runs made (noted in `failed`)."""
     from fempic.study import runner as runs
@@ -647,7 +691,7 @@ def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed, cam
             log(f"diagnose: refining {n} stopped, the run at {q:.6g} failed twice")
             failed[f"{n}={q:.6g}"] = str(err)
             break
-        evals = sorted(evals + [(u, Model(sample(profiles_of(d), pts, camera),
+        evals = sorted(evals + [(u, Model(sample(prof(d), pts, camera),
                                           summ["m_dot"]))], key=lambda t: t[0])
         dirs[u] = d
         n_runs += 1
@@ -657,6 +701,23 @@ def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed, cam
     u_m, c_m = model_minimum(evals, metric, lo_u, hi_u)
     return dict(value=e.from_u(u_m), chi2=c_m, model=interp_model(evals, u_m),
                 evals=evals, u=u_m, refined=True, runs=n_runs, dirs=dirs)
+
+
+def _noise_md(noise):
+    """The sentence on the simulation's noise against the data's own error."""
+    K, s1, s, sd = (noise.get(k) for k in ("members", "s_sim_one_run", "s_sim", "data_error"))
+    if K is None:
+        return ""
+    each = ("one run" if K == 1 else f"the mean of a seed ensemble of {K} runs (one run: "
+            f"{s1:.3g})")
+    if sd is None:
+        return (f"Each model evaluation is {each}, s_sim {s:.3g}; the data give no vy_err, so "
+                "the simulation's noise is not compared with theirs.")
+    verdict = ("below the data's own error" if s <= sd else
+               f"above the data's own error, by {s / sd:.2g}x: {math.ceil((s1 / sd) ** 2)} "
+               "members (or a window that much longer) would bring it below; the fit's "
+               "errors include it")
+    return f"Each model evaluation is {each}: s_sim {s:.3g}, {verdict} ({sd:.3g})."
 
 
 def report_md(rep, case_path):
@@ -702,7 +763,8 @@ def report_md(rep, case_path):
                  f"{g['held_out_points']['missed_after']} fitted; "
                  if "held_out_points" in g else "")
               + f"m_dot in the fit: {rep['data']['m_dot_in_fit']}.  Noise: simulation "
-              f"{rep['noise']['s_sim']:.3g} (relative), camera: {rep['noise']['camera']}.", "",
+              f"{rep['noise']['s_sim']:.3g} (relative), camera: {rep['noise']['camera']}.",
+              "", _noise_md(rep["noise"]), "",
               "| rank | candidate | kind | fitted | chi^2/dof | Delta | refined by runs |",
               "|---|---|---|---|---|---|---|"]
     for c in rep["candidates"]:
@@ -748,7 +810,8 @@ def diagnose_cmd(args):
     rep = diagnose_causes(args.case, meas, args.out, max_causes=args.max_causes,
                           names=args.candidates, hold_out=args.hold_out, refine=args.refine,
                           max_runs=args.max_runs, runs_dir=args.runs,
-                          resolution_check=args.resolution_check)
+                          resolution_check=args.resolution_check, ensemble=args.ensemble,
+                          max_members=args.max_members)
     models = rep.pop("_models")
     if MPI.COMM_WORLD.rank == 0:
         write_json(args.out / "diagnosis.json", rep)

@@ -118,6 +118,50 @@ class Model:
         self.v, self.m_dot = np.asarray(v, float), float(m_dot)
 
 
+def s_sim_of(a, b, pts):
+    """The simulation's relative point noise from two runs of one case with different seeds:
+    rms((v_a - v_b) / v) / sqrt(2) over the points where both have a value (v the data)."""
+    ok = np.isfinite(a.v) & np.isfinite(b.v) & (pts.v != 0)
+    if not ok.any():
+        return float("nan")
+    return float(np.sqrt(np.mean(((a.v[ok] - b.v[ok]) / pts.v[ok]) ** 2) / 2))
+
+
+def s_sim_pooled(groups, pts):
+    """A single run's relative point noise from groups of runs of the same case with
+    different seeds (each group one case: the base and its re-seed), pooled over the groups:
+    sqrt(mean_i [sum_g sum_k (v_gki - vbar_gi)^2 / (sum_g (K_g - 1))] / v_i^2) over the points
+    where every run has a value (v the data).  For two single runs it is s_sim_of."""
+    ok = pts.v != 0
+    for g in groups:
+        for m in g:
+            ok &= np.isfinite(m.v)
+    dof = sum(len(g) - 1 for g in groups)
+    if not ok.any() or dof < 1:
+        return float("nan")
+    ss = sum(np.sum([(m.v[ok] - np.mean([q.v[ok] for q in g], axis=0)) ** 2 for m in g], axis=0)
+             for g in groups)
+    return float(np.sqrt(np.mean(ss / dof / pts.v[ok] ** 2)))
+
+
+def data_error(pts):
+    """The data's own relative error at the fit points, rms(vy_err / |v|), or None when the
+    data give no vy_err."""
+    ok = pts.fit & (pts.err > 0) & (pts.v != 0)
+    if not ok.any():
+        return None
+    return float(np.sqrt(np.mean((pts.err[ok] / pts.v[ok]) ** 2)))
+
+
+def members_for(s_one, s_data, max_members):
+    """Seed-ensemble members that bring a run's point noise s_one below the data's error:
+    ceil((s_one / s_data)^2) (the noise of a mean of K independent runs is s_one / sqrt(K)),
+    1 when the data give no error, at most max_members."""
+    if s_data is None or not np.isfinite(s_one) or s_one <= s_data:
+        return 1
+    return int(min(max_members, math.ceil((s_one / s_data) ** 2 - 1e-9)))
+
+
 class Metric:
     """The noise model of a diagnosis and its chi^2 over the fit points (and m_dot, where the
     fit uses it):

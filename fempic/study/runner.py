@@ -27,6 +27,7 @@ import os
 import subprocess
 import sys
 import threading
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -37,7 +38,8 @@ from fempic.case import Case, CaseError, apply_overrides, case_to_toml
 from fempic.errors import MassBalanceError, RunFailed, SolverError
 
 __all__ = ["run_summary", "read_profile", "run_one", "run_many", "runner", "cached", "spread",
-           "ranks_per_run",
+           "ranks_per_run", "member_jobs", "ensemble_dir", "combine", "run_ensembles",
+           "ensemble_runner", "ENSEMBLE_SEED_STRIDE",
            "workers_for", "write_csv", "label", "mid_line", "attempt", "RETRY_SEED_OFFSET"]
 
 #: a failed run is made once more with particles.seed + this
@@ -344,6 +346,121 @@ def run_many(jobs: Sequence[tuple[Case, Path]], comm=None, log: Callable[[str], 
     log(f"{len(jobs)} runs, {n} at a time (worker processes)")
     with ThreadPoolExecutor(max_workers=n) as pool:
         return list(pool.map(one, jobs))
+
+
+#: member k of a seed ensemble has particles.seed + k * this (member 0 is the case itself)
+ENSEMBLE_SEED_STRIDE = 7919
+
+
+def member_jobs(case: Case, run_dir, members: int) -> list[tuple[Case, Path]]:
+    """The runs of a seed ensemble of `members` runs of `case`: member 0 is the case in
+    run_dir itself (so a run already made is the ensemble's first member), member k the case
+    with particles.seed + k ENSEMBLE_SEED_STRIDE in run_dir.m<k>."""
+    d = Path(run_dir)
+    return [(case, d)] + [(apply_overrides(case, {"particles.seed": case.particles.seed
+                                                  + k * ENSEMBLE_SEED_STRIDE}),
+                           d.with_name(f"{d.name}.m{k}")) for k in range(1, members)]
+
+
+def ensemble_dir(run_dir, members: int) -> Path:
+    """Where the ensemble of `members` runs of run_dir is combined (run_dir itself for 1)."""
+    d = Path(run_dir)
+    return d if members == 1 else d.with_name(f"{d.name}.x{members}")
+
+
+def combine(case: Case, run_dir, member_sums: Sequence[Mapping]) -> dict:
+    """The seed ensemble of run_dir as one run: ensemble_dir(run_dir, K) gets profiles.csv,
+    the members' mean of each bin's vy and vx (bins empty in a member are left out of its
+    mean; vy_std is the members' spread, ddof 1), and study_run.json, a run_summary whose
+    m_dot, k and the other figures are the members' means, m_dot_err the error of that mean
+    (sqrt(sum err_k^2) / K), quasi_steady only if every member's was, lost_kg and wall_time_s
+    summed; ``members`` lists the members' directories.  Returns that summary."""
+    K = len(member_sums)
+    out = ensemble_dir(run_dir, K)
+    if K == 1:
+        return dict(member_sums[0])
+    out.mkdir(parents=True, exist_ok=True)
+    from fempic.observe.measured import read_measured
+    cols = [read_measured(Path(m["run_dir"]) / "profiles.csv").columns for m in member_sums]
+    y, x = cols[0]["y"], cols[0]["x"]
+    for c, m in zip(cols[1:], member_sums[1:]):
+        if c["y"].shape != y.shape or not (np.allclose(c["y"], y) and np.allclose(c["x"], x)):
+            raise RunFailed(f"combine: {m['run_dir']}/profiles.csv has other bins than "
+                            f"{member_sums[0]['run_dir']}", out)
+    stack = {k: np.stack([c[k] for c in cols]) for k in ("vy", "vx", "eps_p")}
+    with warnings.catch_warnings():     # a bin empty in every member stays NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = {k: np.nanmean(a, axis=0) for k, a in stack.items()}
+        spread = np.nanstd(stack["vy"], axis=0, ddof=1)
+    nan = float("nan")
+    num = lambda k: np.array([float(m.get(k, nan)) if m.get(k) is not None else nan  # noqa
+                              for m in member_sums])
+    err = num("m_dot_err")
+    summ = dict(member_sums[0])
+    for k, v in member_sums[0].items():
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            with np.errstate(invalid="ignore"):
+                summ[k] = float(np.nanmean(num(k))) if np.isfinite(num(k)).any() else nan
+    summ.update(
+        m_dot_err=float(np.sqrt(np.sum(err ** 2)) / K) if np.isfinite(err).all() else nan,
+        quasi_steady=all(bool(m.get("quasi_steady")) for m in member_sums),
+        lost_kg=float(np.nansum(num("lost_kg"))), wall_time_s=float(np.nansum(num("wall_time_s"))),
+        parcels=int(round(float(np.nanmean(num("parcels"))))), run_dir=str(out),
+        members=[str(m["run_dir"]) for m in member_sums])
+    if member_sums[0].get("profile_vy") and all(
+            len(m.get("profile_vy", [])) == len(member_sums[0]["profile_vy"])
+            for m in member_sums):
+        with np.errstate(invalid="ignore"):
+            summ["profile_vy"] = np.nanmean([m["profile_vy"] for m in member_sums],
+                                            axis=0).tolist()
+    lines = [f"# mass_flux = {summ['m_dot']!r}", f"# mass_flux_err = {summ['m_dot_err']!r}",
+             f"# k = {summ['k']!r}", f"# source = fempic seed ensemble of {K} runs",
+             "y,x,vy,vx,eps_p,vy_std,n_samples"]
+    n = np.sum(np.isfinite(stack["vy"]), axis=0)
+    lines += [f"{y[i]!r},{x[i]!r},{mean['vy'][i]!r},{mean['vx'][i]!r},{mean['eps_p'][i]!r},"
+              f"{spread[i]!r},{int(n[i])}" for i in range(y.size)]
+    (out / "profiles.csv").write_text("\n".join(lines) + "\n")
+    (out / "case.toml").write_text(case_to_toml(case))
+    (out / "study_run.json").write_text(json.dumps(summ, allow_nan=True))
+    return summ
+
+
+def run_ensembles(jobs: Sequence[tuple[Case, Path]], members: int, comm=None,
+                  log: Callable[[str], None] = print, run=None, tolerate: bool = False,
+                  reuse: bool = True) -> list[dict]:
+    """run_many over the seed ensembles of `members` runs of each job (member_jobs), all
+    members side by side, each ensemble then combined (`combine`); an ensemble with a member
+    that failed twice is ``{"failed": ...}`` (tolerate) or a RunFailed."""
+    from mpi4py import MPI
+    comm = MPI.COMM_WORLD if comm is None else comm
+    expanded = [member_jobs(c, d, members) for c, d in jobs]
+    flat = run_many([j for e in expanded for j in e], comm, log, run, tolerate, reuse)
+    out, i = [], 0
+    for (case, d), e in zip(jobs, expanded):
+        part, i = flat[i:i + len(e)], i + len(e)
+        bad = [p for p in part if "failed" in p]
+        if bad:
+            out.append({"failed": bad[0]["failed"], "run_dir": str(d)})
+            continue
+        res = combine(case, d, part) if comm.rank == 0 else None
+        out.append(comm.bcast(res, root=0))
+    return out
+
+
+def ensemble_runner(run: Callable[[Case, Path], dict], members: int,
+                    comm=None) -> Callable[[Case, Path], dict]:
+    """run(case, run_dir) for a seed ensemble: the members one after the other with `run`,
+    then combined; a member that fails raises (the caller's `attempt` retries the ensemble)."""
+    if members == 1:
+        return run
+    from mpi4py import MPI
+    comm = MPI.COMM_WORLD if comm is None else comm
+
+    def run_e(case, d):
+        part = [run(c, dd) for c, dd in member_jobs(case, d, members)]
+        res = combine(case, d, part) if comm.rank == 0 else None
+        return comm.bcast(res, root=0)
+    return run_e
 
 
 def cached(case: Case, run_dir) -> dict | None:
