@@ -3,9 +3,6 @@ file, line, key or column, the value and what is allowed: never a traceback.  Un
 message is printed once (rank 0) and every rank exits."""
 from __future__ import annotations
 
-import os
-import shutil
-import subprocess
 import sys
 from pathlib import Path
 
@@ -105,13 +102,9 @@ def test_pivlab_y_flip_is_the_same_on_every_route(tmp_path, capsys):
 
 @pytest.mark.mpi
 def test_bad_input_under_mpirun_one_message_every_rank_exits(tmp_path):
-    mpirun = shutil.which("mpirun")
-    if mpirun is None:
-        pytest.skip("mpirun not found")
-    r = subprocess.run([mpirun, "--allow-run-as-root", "--oversubscribe", "-n", "2",
-                        sys.executable, "-m", "fempic", "run", str(SMALL), "--set",
-                        "particles.eps_cp=1.5", "--out", str(tmp_path / "o")],
-                       capture_output=True, text=True, timeout=120, env=dict(os.environ))
+    from _mpirun import mpirun
+    r = mpirun([sys.executable, "-m", "fempic", "run", SMALL, "--set", "particles.eps_cp=1.5",
+                "--out", tmp_path / "o"], timeout=120)
     assert r.returncode == 2, r.stderr[-2000:]
     assert r.stderr.count("particles.eps_cp = 1.5: must be in (0, 1)") == 1, r.stderr
     assert "Traceback" not in r.stderr

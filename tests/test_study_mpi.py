@@ -10,9 +10,6 @@ jobs and reuse=True must return the runs already made (the same run_dir, no new 
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import subprocess
 import sys
 from pathlib import Path
 
@@ -20,6 +17,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
 
 TINY = {"time.end": 0.02, "time.sample_window": 0.02, "mesh.size": 0.004}
 
@@ -54,14 +52,9 @@ def main(out):
 
 @pytest.mark.mpi
 def test_runs_spread_over_the_ranks_equal_serial_runs(tmp_path):
-    mpirun = shutil.which("mpirun")
-    if mpirun is None:
-        pytest.skip("mpirun not found")
+    from _mpirun import mpirun
     from fempic.study.runner import run_one
-    out = subprocess.run([mpirun, "--allow-run-as-root", "--oversubscribe", "-n", "2",
-                          str(ROOT / ".venv" / "bin" / "python"), __file__, str(tmp_path / "mpi")],
-                         cwd=ROOT, env=dict(os.environ), capture_output=True, text=True,
-                         timeout=600)
+    out = mpirun([ROOT / ".venv" / "bin" / "python", __file__, tmp_path / "mpi"])
     assert out.returncode == 0, out.stderr[-3000:]
     got = json.loads(out.stdout.strip().splitlines()[-1])
     ref = [figures(run_one(c, d), d) for c, d in jobs(tmp_path / "serial")]

@@ -317,6 +317,17 @@ def create_domain(case: Case, comm=None, verbose: bool = False) -> Domain:
                   dim=case.geometry.dim, depth=float(case.geometry.depth))
 
 
+def _gmsh_to_read(verbose):
+    """gmsh, initialised for reading a file (quiet unless verbose), and whether this call
+    initialised it (then the caller finalises it)."""
+    import gmsh
+    was_ours = not _gmsh_initialized(gmsh)
+    gmsh = _ensure_gmsh()
+    gmsh.option.setNumber("General.Terminal", 1 if verbose else 0)
+    gmsh.option.setNumber("General.Verbosity", 5 if verbose else 2)
+    return gmsh, was_ours
+
+
 def check_mesh_file(case: Case, comm=None) -> None:
     """CaseError naming mesh.file (on every rank of ``comm``) when rank 0's gmsh cannot read
     the case's mesh file or :func:`mesh_file_mismatch` finds it another geometry's; nothing is
@@ -326,10 +337,7 @@ def check_mesh_file(case: Case, comm=None) -> None:
     path = case.mesh.file
     error = None
     if comm.rank == 0:
-        import gmsh
-        was_ours = not _gmsh_initialized(gmsh)
-        gmsh = _ensure_gmsh()
-        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh, was_ours = _gmsh_to_read(verbose=False)
         try:
             gmsh.clear()
             gmsh.merge(str(path))
@@ -358,11 +366,7 @@ def read_domain(case: Case, comm=None, verbose: bool = False) -> Domain:
     path = case.mesh.file
     was_ours = False
     if comm.rank == 0:
-        import gmsh
-        was_ours = not _gmsh_initialized(gmsh)
-        gmsh = _ensure_gmsh()
-        gmsh.option.setNumber("General.Terminal", 1 if verbose else 0)
-        gmsh.option.setNumber("General.Verbosity", 5 if verbose else 2)
+        _, was_ours = _gmsh_to_read(verbose)
     try:
         mesh, cell_tags, facet_tags = read_msh(path, comm, 0, gdim=case.geometry.dim,
                                                check=lambda gmsh: mesh_file_mismatch(case, gmsh))
