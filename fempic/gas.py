@@ -232,10 +232,8 @@ class GasSolver:
         exactly as the uninterrupted one (a new GAMG costs ~2.4 its re-set-up, so not every
         step)."""
         old = self._ksp["pressure"]
-        ksp = PETSc.KSP().create(self.mesh.comm)
-        ksp.setOptionsPrefix(old.getOptionsPrefix())
+        ksp = compat.ksp(self.mesh.comm, *self._options["pressure"])
         ksp.setOperators(self._A2)
-        ksp.setFromOptions()
         ksp.setConvergenceHistory(reset=True)
         old.destroy()
         self._ksp["pressure"] = ksp
@@ -246,19 +244,20 @@ class GasSolver:
             raise ValueError(f"GasSolver: petsc_options has {sorted(unknown)}; allowed keys: "
                              f"{sorted(_DEFAULT_OPTIONS)}")
         k = next(_instances)
-        opts, ksps = PETSc.Options(), {}
+        # each solver's options are set in PETSc's database only while its KSP reads them
+        # (compat.ksp), and kept here for renew_solvers: the database holds at most 512
+        # options, and a process that makes many runs (a study under mpirun) must not fill it
+        ksps, self._options = {}, {}
         for name, A in [("momentum", self._A1), ("pressure", self._A2), ("correction", self._A3)]:
-            ksp = PETSc.KSP().create(self.mesh.comm)
-            ksp.setOperators(A)
             prefix = f"fempic_gas{k}_{name}_"
-            ksp.setOptionsPrefix(prefix)
             defaults = dict(_DEFAULT_OPTIONS[name])
             if defaults.get("ksp_type") == "preonly":
                 defaults.update(compat.direct_solver(self.mesh.comm))
-            for key, value in {**defaults, **petsc_options.get(name, {})}.items():
-                opts[prefix + key.lstrip("-")] = (str(value).lower() if isinstance(value, bool)
-                                                  else value)
-            ksp.setFromOptions()
+            options = {key.lstrip("-"): (str(value).lower() if isinstance(value, bool) else value)
+                       for key, value in {**defaults, **petsc_options.get(name, {})}.items()}
+            self._options[name] = (prefix, options)
+            ksp = compat.ksp(self.mesh.comm, prefix, options)
+            ksp.setOperators(A)
             ksp.setConvergenceHistory(reset=True)   # this solve's residual norms, for the report
             ksps[name] = ksp
         for name in ("momentum", "correction"):  # start from the last solution

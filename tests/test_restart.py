@@ -214,3 +214,19 @@ def test_a_diverged_gas_solve_stops_the_run_and_keeps_the_checkpoint_before_it(t
                  str(out)]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["steps"] == 60 and s["solver"]["gas_pressure"]["failed_steps"] == 0
+
+
+def test_runs_leave_petsc_options_database_empty():
+    """PETSc's options database holds at most 512 entries in all: a process that makes many runs
+    (a study under mpirun runs them all in one process) must leave none behind.  Two
+    Simulations with every solver (gas, packing, filter, mu(I) friction) and a renewal of the
+    pressure solver (what a checkpoint does) leave the database as they found it."""
+    from petsc4py import PETSc
+    from fempic.simulation import Simulation
+    before = dict(PETSc.Options().getAll())
+    case = load_case(SMALL, ["mesh.size=0.004", "frictional.model=mu_i", "packing.eps_sub=0.8"])
+    for _ in range(2):
+        sim = Simulation(case)
+        sim.step()
+        sim.gas.renew_solvers()
+    assert dict(PETSc.Options().getAll()) == before
