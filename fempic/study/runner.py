@@ -410,7 +410,8 @@ def combine(case: Case, run_dir, member_sums: Sequence[Mapping]) -> dict:
     if member_sums[0].get("profile_vy") and all(
             len(m.get("profile_vy", [])) == len(member_sums[0]["profile_vy"])
             for m in member_sums):
-        with np.errstate(invalid="ignore"):
+        with warnings.catch_warnings():     # a bin empty in every member stays NaN
+            warnings.simplefilter("ignore", RuntimeWarning)
             summ["profile_vy"] = np.nanmean([m["profile_vy"] for m in member_sums],
                                             axis=0).tolist()
     lines = [f"# mass_flux = {summ['m_dot']!r}", f"# mass_flux_err = {summ['m_dot_err']!r}",
