@@ -65,7 +65,7 @@ from fempic.gas import GasSolver
 from fempic.health import SolverHealth
 from fempic.particles.feed import SiloFeed
 from fempic.particles.fill import Lattice
-from fempic.particles.migration import migrate, migration_flags
+from fempic.particles.migration import migrate
 from fempic.particles.outlet import Discharge
 from fempic.particles.parcels import Parcels
 from fempic.registry import family
@@ -239,10 +239,8 @@ class Simulation:
                                    return_index=True)
         x_pool = np.concatenate(self.comm.allgather(x[shared])).reshape(-1, self.gdim)[i_pool]
         sure &= ~np.isin(k, k_pool)
-        mine, pool_cells, _ = self._claim(x_pool, self.comm)
-        self._add_placed(np.concatenate([x[sure], x_pool[mine]]),
-                         np.zeros((int(sure.sum()) + int(mine.sum()), self.gdim)),
-                         np.concatenate([cells[sure], pool_cells[mine]]))
+        self._add_placed(x[sure], np.zeros((int(sure.sum()), self.gdim)), cells[sure])
+        self._place(x_pool, np.zeros_like(x_pool), self.comm, count_unplaced_as_outside=True)
 
     #: a point whose smallest barycentric coordinate in its cell is above EDGE is in no other
     #: cell (the location tolerance is fempic.fem.locate.TOL = 1e-12)
@@ -271,28 +269,30 @@ class Simulation:
         self.parcels.extend(new)
         return n_new
 
-    def _feed_place(self, x, v):
-        """The silo's new parcels (the same candidates on every rank of the feed group, which
-        holds the ranks whose cells reach into the feed band; fempic.particles.feed): each goes
-        to the rank owning its cell.  A candidate within round-off of a wall or of the inlet,
-        held by no cell, is moved a little towards the band's centre and placed again; all
-        ranks call this.  Returns the number of parcels fed (over all ranks)."""
+    def _place(self, x, v, comm, count_unplaced_as_outside=False):
+        """Parcels at x with velocities v, known identically on every rank of comm (None on a
+        rank outside it): each goes to the lowest rank of comm whose owned cell holds it, and
+        is booked; all ranks of self.comm call this.  A point that no cell holds is not a
+        parcel with count_unplaced_as_outside; otherwise it lies within round-off of a wall or
+        of the inlet (a fed parcel): it is moved 1e-6, then 1e-4, then 1e-2 of its distance
+        towards the feed band's centre and placed again, and one still unplaced is a
+        MassBalanceError.  Returns the number of parcels added (over all ranks)."""
         keep_x, keep_v, keep_c = [], [], []
         left, replaced = 0, 0
-        if self.feed_comm is not None:
+        if comm is not None:
             for attempt in range(4):
-                mine, cells, nobody = self._claim(x, self.feed_comm)
+                mine, cells, nobody = self._claim(x, comm)
                 keep_x.append(x[mine])
                 keep_v.append(v[mine])
                 keep_c.append(cells[mine])
                 if attempt:
                     replaced += int(len(x) - nobody.sum())
                 left = int(nobody.sum())
-                if not left or attempt == 3:
+                if not left or count_unplaced_as_outside or attempt == 3:
                     break
                 x = self.feed.pull_inside(x[nobody], 1e-6 * 100.0 ** attempt)
                 v = v[nobody]
-        counts = np.array([left, replaced], dtype=np.int64)
+        counts = np.array([0 if count_unplaced_as_outside else left, replaced], dtype=np.int64)
         self.comm.Allreduce(MPI.IN_PLACE, counts, op=MPI.MAX)
         left, replaced = (int(c) for c in counts)
         if left:
@@ -322,31 +322,11 @@ class Simulation:
         return n
 
     def _inject(self, x, v, count_unclaimed_as_outside=False):
-        """Add parcels at x (any rank); each ends on the rank owning its cell, and is booked."""
-        par = self.case.particles
-        new = self.parcels.empty_like()
-        new.add(x, v, par.diameter, par.density, par.per_parcel, cell=np.full(len(x), -1, np.int32))
-        mig = migrate(new, migration_flags(new, self.cg), self.cg, self.comm,
-                      locator=self.locator)
-        # a fed parcel within round-off of a wall or of the inlet that no rank's cells claim is
-        # moved a little further in (towards the feed band's centre) and placed again
-        for attempt in range(3):
-            n_out = self.comm.allreduce(len(mig.unclaimed))
-            if not n_out or count_unclaimed_as_outside:
-                break
-            retry = mig.unclaimed
-            retry.x = self.feed.pull_inside(retry.x, 1e-6 * 100.0 ** attempt)
-            mig = migrate(retry, migration_flags(retry, self.cg), self.cg, self.comm,
-                          locator=self.locator)
-            new.extend(retry)
-            self.stats["feed_replaced"] += n_out - self.comm.allreduce(len(mig.unclaimed))
-        if n_out and not count_unclaimed_as_outside:
-            raise MassBalanceError(f"{n_out} fed parcels were placed outside the domain (and "
-                                   "still after moving them towards the feed band's centre)")
-        n_new = self.comm.allreduce(len(new))
-        self.ledger.inject(n_new, self.comm.allreduce(float(new.mass().sum())))
-        self.parcels.extend(new)
-        return n_new
+        """Add parcels at x (any rank; shared with every rank, then each taken by the rank
+        owning its cell: `_place`), and book them."""
+        xa = np.concatenate(self.comm.allgather(np.asarray(x, float))).reshape(-1, self.gdim)
+        va = np.concatenate(self.comm.allgather(np.asarray(v, float))).reshape(-1, self.gdim)
+        return self._place(xa, va, self.comm, count_unclaimed_as_outside)
 
     # -- checkpoints -----------------------------------------------------------------------
     def state(self) -> dict:
@@ -462,7 +442,7 @@ class Simulation:
         budget = self.discharge.count["outlet"] - self.fed
         xs, vs = self.feed.inject(p.x, p.v, p.volume(), self.comm, budget=budget,
                                   generate=self.feed_comm is not None)
-        self.fed += self._feed_place(xs, vs)
+        self.fed += self._place(xs, vs, self.feed_comm)
         self.timing["parcels"] += _time.perf_counter() - tic
         # implicit packing on the predicted volume fraction
         tic = _time.perf_counter()
