@@ -32,15 +32,10 @@ class MshReadError(ValueError):
     says why; every rank raises it)."""
 
 
-def read_msh(filename, comm, rank=0, gdim=2, check=None):
-    """Read a gmsh .msh file on ``rank`` and distribute it -> (mesh, cell_tags, facet_tags).
-
-    What ``gmshio.read_from_msh(filename, comm, rank, gdim=gdim)`` does from dolfinx 0.6 on;
-    0.5.2's cannot run (it returns an undefined name on the reading rank and passes one to
-    model_to_mesh on the others: NameError).  gmsh must be initialised on ``rank``; the file
-    replaces its current model there.  ``check(gmsh)``, run on ``rank`` once the file is read,
-    returns why the file cannot be used (None: it can); that reason, or gmsh's failure to read
-    the file, is raised as MshReadError on every rank before anything is distributed."""
+def check_msh(filename, comm, rank=0, check=None):
+    """Read a gmsh .msh file into gmsh's current model on ``rank`` (gmsh initialised there)
+    and check it: ``check(gmsh)`` returns why the file cannot be used (None: it can).  That
+    reason, or gmsh's failure to read the file, is raised as MshReadError on every rank."""
     import gmsh
     error = None
     if comm.rank == rank:
@@ -54,6 +49,17 @@ def read_msh(filename, comm, rank=0, gdim=2, check=None):
     error = comm.bcast(error, root=rank)
     if error is not None:
         raise MshReadError(error)
+
+
+def read_msh(filename, comm, rank=0, gdim=2, check=None):
+    """Read a gmsh .msh file on ``rank`` and distribute it -> (mesh, cell_tags, facet_tags).
+
+    What ``gmshio.read_from_msh(filename, comm, rank, gdim=gdim)`` does from dolfinx 0.6 on;
+    0.5.2's cannot run (it returns an undefined name on the reading rank and passes one to
+    model_to_mesh on the others: NameError).  The file is read and checked by `check_msh`
+    (MshReadError on every rank before anything is distributed)."""
+    import gmsh
+    check_msh(filename, comm, rank, check)
     return model_to_mesh(gmsh.model, comm, rank, gdim=gdim)
 
 

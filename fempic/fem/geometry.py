@@ -328,48 +328,20 @@ def _gmsh_to_read(verbose):
     return gmsh, was_ours
 
 
-def check_mesh_file(case: Case, comm=None) -> None:
-    """CaseError naming mesh.file (on every rank of ``comm``) when rank 0's gmsh cannot read
-    the case's mesh file or :func:`mesh_file_mismatch` finds it another geometry's; nothing is
-    distributed (`fempic check`)."""
-    from mpi4py import MPI
-    comm = MPI.COMM_WORLD if comm is None else comm
-    path = case.mesh.file
-    error = None
-    if comm.rank == 0:
-        gmsh, was_ours = _gmsh_to_read(verbose=False)
-        try:
-            gmsh.clear()
-            gmsh.merge(str(path))
-            error = mesh_file_mismatch(case, gmsh)
-        except Exception as e:  # noqa: BLE001 - gmsh raises Exception; re-raised on every rank
-            error = f"gmsh cannot read it ({e})"
-            was_ours = True     # gmsh 4.8 stays "busy" after a failed read: restart it
-        if was_ours:
-            gmsh.finalize()
-            _OWN["initialized"] = False
-        else:
-            gmsh.clear()
-    error = comm.bcast(error, root=0)
-    if error is not None:
-        raise CaseError(f"mesh.file = {format_value(path)}: {error}")
-
-
-def read_domain(case: Case, comm=None, verbose: bool = False) -> Domain:
-    """The mesh of ``mesh.file``: read on rank 0 of ``comm`` (no gmsh geometry is built),
-    checked against the case (:func:`mesh_file_mismatch`), distributed by dolfinx.  A file
-    that gmsh cannot read or that is another geometry's: CaseError naming mesh.file (every
-    rank)."""
-    from mpi4py import MPI
-    from fempic.fem.compat import MshReadError, read_msh
-    comm = MPI.COMM_WORLD if comm is None else comm
+def _mesh_file(case: Case, comm, verbose: bool, distribute: bool):
+    """The case's mesh file read on rank 0 of ``comm`` and checked against the case
+    (:func:`mesh_file_mismatch`), then distributed by dolfinx (``distribute``: (mesh,
+    cell_tags, facet_tags)) or not (None).  A file that gmsh cannot read or that is another
+    geometry's: CaseError naming mesh.file (every rank)."""
+    from fempic.fem.compat import MshReadError, check_msh, read_msh
     path = case.mesh.file
     was_ours = False
     if comm.rank == 0:
         _, was_ours = _gmsh_to_read(verbose)
+    check = lambda gmsh: mesh_file_mismatch(case, gmsh)      # noqa: E731
     try:
-        mesh, cell_tags, facet_tags = read_msh(path, comm, 0, gdim=case.geometry.dim,
-                                               check=lambda gmsh: mesh_file_mismatch(case, gmsh))
+        out = (read_msh(path, comm, 0, gdim=case.geometry.dim, check=check) if distribute
+               else check_msh(path, comm, 0, check=check))
     except MshReadError as e:
         if comm.rank == 0:      # gmsh 4.8 stays "busy" after a failed read: only a restart
             import gmsh         # recovers it
@@ -378,5 +350,24 @@ def read_domain(case: Case, comm=None, verbose: bool = False) -> Domain:
         raise CaseError(f"mesh.file = {format_value(path)}: {e}") from None
     if comm.rank == 0 and was_ours:
         finalize_gmsh()
+    return out
+
+
+def check_mesh_file(case: Case, comm=None) -> None:
+    """CaseError naming mesh.file (on every rank of ``comm``) when rank 0's gmsh cannot read
+    the case's mesh file or :func:`mesh_file_mismatch` finds it another geometry's; nothing is
+    distributed (`fempic check`)."""
+    from mpi4py import MPI
+    _mesh_file(case, MPI.COMM_WORLD if comm is None else comm, False, distribute=False)
+
+
+def read_domain(case: Case, comm=None, verbose: bool = False) -> Domain:
+    """The mesh of ``mesh.file``: read on rank 0 of ``comm`` (no gmsh geometry is built),
+    checked against the case (:func:`mesh_file_mismatch`), distributed by dolfinx.  A file
+    that gmsh cannot read or that is another geometry's: CaseError naming mesh.file (every
+    rank)."""
+    from mpi4py import MPI
+    comm = MPI.COMM_WORLD if comm is None else comm
+    mesh, cell_tags, facet_tags = _mesh_file(case, comm, verbose, distribute=True)
     return Domain(mesh=mesh, cell_tags=cell_tags, facet_tags=facet_tags, tags=dict(TAGS),
                   dim=case.geometry.dim, depth=float(case.geometry.depth))
