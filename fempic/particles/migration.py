@@ -82,20 +82,15 @@ def _exchange(comm, rows, dest, graph=None, ranks=None):
     if graph is not None:
         scount = np.bincount(np.searchsorted(ranks, dest), minlength=len(ranks)).astype(np.int64)
         rcount = np.asarray(graph.neighbor_alltoall(scount.tolist()), dtype=np.int64)
-        link = graph
+        exchange = graph.Neighbor_alltoallv
     else:
         scount = np.bincount(dest, minlength=comm.size).astype(np.int64)
         rcount = np.asarray(comm.alltoall(scount.tolist()), dtype=np.int64)
-        link = comm
+        exchange = comm.Alltoallv
     sdispl = np.concatenate([[0], np.cumsum(scount)[:-1]]).astype(np.int64) * ncol
     rdispl = np.concatenate([[0], np.cumsum(rcount)[:-1]]).astype(np.int64) * ncol
     recv = np.empty((int(rcount.sum()), ncol))
-    send_spec = [rows, scount * ncol, sdispl, MPI.DOUBLE]
-    recv_spec = [recv, rcount * ncol, rdispl, MPI.DOUBLE]
-    if graph is not None:
-        link.Neighbor_alltoallv(send_spec, recv_spec)
-    else:
-        link.Alltoallv(send_spec, recv_spec)
+    exchange([rows, scount * ncol, sdispl, MPI.DOUBLE], [recv, rcount * ncol, rdispl, MPI.DOUBLE])
     return recv
 
 

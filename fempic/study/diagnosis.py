@@ -70,7 +70,7 @@ from fempic.study.effects import (EFFECTS, apply_effects, camera_sample, case_va
 from fempic.study.fit import (Metric, Model, Points, bracket, data_error, delta_detail,
                               delta_of, interp_model, linear_fit, members_for, minimise_1d,
                               model_minimum, nearest_line, profile_rows, profiles_of, response,
-                              s_sim_of, s_sim_pooled, sample, slope, stderr_of)
+                              s_sim_pooled, sample, slope, stderr_of)
 from fempic.observe.measured import write_measured
 
 __all__ = ["apply_effects", "camera_sample", "compare", "diagnose", "diagnose_causes",
@@ -263,7 +263,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     # evaluation when one run is noisier than the data
     one = [Model(sample(profiles_of(d), pts, camera), r["m_dot"])
            for (_, d), r in zip(jobs[:2], sums[:2])]
-    s_single, s_data = s_sim_of(*one, pts), data_error(pts)
+    s_single, s_data = s_sim_pooled([one], pts), data_error(pts)
     members = members_for(s_single, s_data, max_members) if ensemble == "auto" else ensemble
     if members > 1:
         log(f"diagnose: s_sim {s_single:.3g} of one run against the data's {s_data:.3g}: "
@@ -275,10 +275,6 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
                 raise RunFailed(f"diagnose: the base case's ensemble ({jobs[k][1]}) failed: "
                                 f"{sums[k]['failed']}", jobs[k][1])
     run = runs.ensemble_runner(run, members)
-
-    def prof(d):
-        """The profiles of a run's ensemble (the run itself for one member)."""
-        return profiles_of(runs.ensemble_dir(d, members))
     failed = {n: sums[2 + k]["failed"] for k, n in enumerate(cands) if "failed" in sums[2 + k]}
     for n in failed:
         log(f"diagnose: candidate {n} dropped, its probe run failed twice")
@@ -286,10 +282,10 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     jobs, sums = jobs[:2] + [jobs[2 + k] for k in keep], sums[:2] + [sums[2 + k] for k in keep]
     cands = {n: q for n, q in cands.items() if n not in failed}
     failed.update(invalid)
-    profs = [prof(d) for _, d in jobs]
+    profs = [_profiles(d, members) for _, d in jobs]
     models = [Model(sample(pr, pts, camera), r["m_dot"]) for pr, r in zip(profs, sums)]
     base, reseed = models[0], models[1]
-    s_sim = s_sim_of(base, reseed, pts)
+    s_sim = s_sim_pooled([[base, reseed]], pts)
     s_pair = s_sim
     if members > 1:
         # one run's noise from the spread of all 2K members (many more realisations than one
@@ -360,7 +356,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         how = run if sub is None else runs.ensemble_runner(runs.runner(sub, reuse=True),
                                                            members, sub)
         return _refine(n, results[n], case, pts, metric, runs_dir, how, max_runs, log, failed,
-                       camera, prof)
+                       camera, members)
     if MPI.COMM_WORLD.size == 1:        # serial: the candidates' runs side by side (threads)
         from concurrent.futures import ThreadPoolExecutor
         with ThreadPoolExecutor(max_workers=runs.workers_for(len(order))) as pool:
@@ -409,7 +405,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
                 "uses the base case's seed noise alone")
             failed[f"{cause} (re-seeded)"] = str(err)
         else:
-            again = Model(sample(prof(d), pts, camera), summ["m_dot"])
+            again = Model(sample(_profiles(d, members), pts, camera), summ["m_dot"])
             devs.append((metric.vec(again) - metric.vec(results[cause]["model"]))
                         / math.sqrt(2))
             best_dir = results[cause].get("dirs", {}).get(results[cause]["u"])
@@ -478,7 +474,6 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
 
 
 POLISH_RUNS = 3        # at most this many runs of the causes' values after the last is named
-
 
 
 def diagnose_causes(case, measured, out, max_causes=1, runs_dir=None, log=print, **kw):
@@ -615,6 +610,13 @@ def _gain(base, after, pts):
     return gain
 
 
+def _profiles(run_dir, members):
+    """The profiles of the seed ensemble of `members` runs of run_dir (the run itself for one:
+    fempic.study.runner.ensemble_dir)."""
+    from fempic.study import runner as runs
+    return profiles_of(runs.ensemble_dir(run_dir, members))
+
+
 def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_run, log,
                    failed, camera, chi2_0, n_all, members=1):
     """Step 3's second probe, on the far side: a candidate whose straight-line fit lands on
@@ -652,8 +654,7 @@ def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_ru
             failed[d.name] = summ["failed"]
             continue
         r, e = results[n], EFFECTS[n]
-        r["evals"] = sorted(r["evals"] + [(um, Model(sample(profiles_of(
-            runs.ensemble_dir(d, members)), pts, camera),
+        r["evals"] = sorted(r["evals"] + [(um, Model(sample(_profiles(d, members), pts, camera),
                                                      summ["m_dot"]))], key=lambda t: t[0])
         r["dirs"][um] = d
         u, c2 = model_minimum(r["evals"], metric, *e.u_bounds())
@@ -662,7 +663,7 @@ def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_ru
 
 
 def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed, camera=None,
-            prof=profiles_of):
+            members=1):
     """Stage 3 for one solver candidate: runs at the piecewise-linear model's minimum.  A run
     that fails twice ends the refinement at the runs made (noted in `failed`)."""
     from fempic.study import runner as runs
@@ -691,7 +692,7 @@ def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed, cam
             log(f"diagnose: refining {n} stopped, the run at {q:.6g} failed twice")
             failed[f"{n}={q:.6g}"] = str(err)
             break
-        evals = sorted(evals + [(u, Model(sample(prof(d), pts, camera),
+        evals = sorted(evals + [(u, Model(sample(_profiles(d, members), pts, camera),
                                           summ["m_dot"]))], key=lambda t: t[0])
         dirs[u] = d
         n_runs += 1

@@ -118,20 +118,12 @@ class Model:
         self.v, self.m_dot = np.asarray(v, float), float(m_dot)
 
 
-def s_sim_of(a, b, pts):
-    """The simulation's relative point noise from two runs of one case with different seeds:
-    rms((v_a - v_b) / v) / sqrt(2) over the points where both have a value (v the data)."""
-    ok = np.isfinite(a.v) & np.isfinite(b.v) & (pts.v != 0)
-    if not ok.any():
-        return float("nan")
-    return float(np.sqrt(np.mean(((a.v[ok] - b.v[ok]) / pts.v[ok]) ** 2) / 2))
-
-
 def s_sim_pooled(groups, pts):
     """A single run's relative point noise from groups of runs of the same case with
     different seeds (each group one case: the base and its re-seed), pooled over the groups:
     sqrt(mean_i [sum_g sum_k (v_gki - vbar_gi)^2 / (sum_g (K_g - 1))] / v_i^2) over the points
-    where every run has a value (v the data).  For two single runs it is s_sim_of."""
+    where every run has a value (v the data).  Two runs of one case, [[a, b]]:
+    rms((v_a - v_b) / v) / sqrt(2)."""
     ok = pts.v != 0
     for g in groups:
         for m in g:

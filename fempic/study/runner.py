@@ -399,8 +399,8 @@ def combine(case: Case, run_dir, member_sums: Sequence[Mapping]) -> dict:
     summ = dict(member_sums[0])
     for k, v in member_sums[0].items():
         if isinstance(v, (int, float)) and not isinstance(v, bool):
-            with np.errstate(invalid="ignore"):
-                summ[k] = float(np.nanmean(num(k))) if np.isfinite(num(k)).any() else nan
+            vals = num(k)
+            summ[k] = float(np.nanmean(vals)) if np.isfinite(vals).any() else nan
     summ.update(
         m_dot_err=float(np.sqrt(np.sum(err ** 2)) / K) if np.isfinite(err).all() else nan,
         quasi_steady=all(bool(m.get("quasi_steady")) for m in member_sums),
