@@ -1,7 +1,8 @@
 """The diagnosis on a controlled pair of DEM data sets: the same flow with one physical change.
 
-The shipped DEM (../shared/data/dem_plate: LIGGGHTS, 2 mm glass beads round a plate in an
-80 x 6 mm channel, the real 32 mm slot, bead-wall friction 0.3 on every wall) and its twin
+The shipped DEM (tests/data/dem_plate, a copy of ../shared/data/dem_plate: LIGGGHTS, 2 mm
+glass beads round a plate in an 80 x 6 mm channel, the real 32 mm slot, bead-wall friction 0.3
+on every wall) and its twin
 (tests/data/dem_plate_smooth_walls: the same input with the front and back walls' bead-wall
 friction 0, everything else as shipped).  Both are diagnosed from the same fempic case
 (demos/cases/dem_plate.toml, walls.mu_w = 0.3 from the beads' physics) with the same
@@ -12,7 +13,7 @@ lower on the twin, and no other candidate may take its place there.
 
     python benchmarks/diagnosis_dem_pair.py [--out results/dem_pair] [--set K=V ...]
         [--candidates side_wall_friction,granular_rheology,p_s,piv_scale] [--refine 1]
-        [--max-runs 2] [--ensemble 1]
+        [--max-runs 2] [--ensemble 1] [--max-members 8] [--window 1] [--max-window 4]
 
 Prints, per data set, the cause, every candidate's fitted value +- stderr and chi^2, the
 held-out Delta before and after, the simulation's noise against the data's; then the pair's
@@ -29,21 +30,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-DEM = Path(os.environ.get("FEMPIC_DEM_DATA", "") or ROOT.parent / "shared" / "data" / "dem_plate")
+DEM = Path(os.environ.get("FEMPIC_DEM_DATA", "") or ROOT / "tests" / "data" / "dem_plate")
 TWIN = ROOT / "tests" / "data" / "dem_plate_smooth_walls"
-
-
-def dem_data(path, outlet_height):
-    """A DEM's measured-data CSV in fempic's frame (its y is the DEM's z: down by the
-    discharge section's height, as demos/dem_plate.py does)."""
-    from fempic.observe.measured import MeasuredData, read_measured
-    d = read_measured(path)
-    return MeasuredData(meta=dict(d.meta), columns={**d.columns, "y": d.y - outlet_height})
 
 
 def main(argv=None):
     from mpi4py import MPI
     from fempic.case import load_case
+    from fempic.observe.measured import read_measured
     from fempic.study import diagnosis
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "dem_pair")
@@ -51,12 +45,22 @@ def main(argv=None):
     ap.add_argument("--candidates", default="side_wall_friction,granular_rheology,p_s,piv_scale")
     ap.add_argument("--refine", type=int, default=1)
     ap.add_argument("--max-runs", type=int, default=2)
-    ap.add_argument("--ensemble", default="1")
+    ap.add_argument("--ensemble", default="1", help="auto or K (default 1)")
+    ap.add_argument("--max-members", type=int, default=8)
+    ap.add_argument("--window", default="1", help="auto or a factor F (default 1)")
+    ap.add_argument("--max-window", type=int, default=4)
+    ap.add_argument("--sets", default="shipped,smooth_walls",
+                    help="the data sets to diagnose (default both: the pair)")
     args = ap.parse_args(argv)
     case = load_case(str(ROOT / "demos" / "cases" / "dem_plate.toml"), args.set)
     Ho = case.geometry.outlet_height
     sets = {"shipped": DEM / "dem_plate.csv", "smooth_walls": TWIN / "dem_plate_smooth_walls.csv"}
+    chosen = [n.strip() for n in args.sets.split(",") if n.strip()]
+    if not chosen or any(n not in sets for n in chosen):
+        raise SystemExit(f"--sets {args.sets}: allowed {', '.join(sets)}")
+    sets = {n: sets[n] for n in chosen}
     ens = args.ensemble if args.ensemble == "auto" else int(args.ensemble)
+    win = args.window if args.window == "auto" else int(args.window)
     names = [n.strip() for n in args.candidates.split(",") if n.strip()]
     say = print if MPI.COMM_WORLD.rank == 0 else (lambda *a, **k: None)
     out = {}
@@ -64,9 +68,11 @@ def main(argv=None):
         if not path.is_file():
             raise SystemExit(f"{name}: no {path} (the DEM data; FEMPIC_DEM_DATA points at "
                              "the shipped DEM's directory)")
-        rep = diagnosis.diagnose(case, dem_data(path, Ho), args.out / name, names=names,
-                                 refine=args.refine, max_runs=args.max_runs,
-                                 runs_dir=args.out / "runs", log=say, ensemble=ens)
+        rep = diagnosis.diagnose(case, read_measured(path).moved_y(-Ho), args.out / name,
+                                 names=names, refine=args.refine, max_runs=args.max_runs,
+                                 runs_dir=args.out / "runs", log=say, ensemble=ens,
+                                 max_members=args.max_members, window=win,
+                                 max_window=args.max_window)
         g = rep["gain"]
         cands = {c["name"]: dict(value=next(iter(c["fitted"].values()))["value"],
                                  stderr=next(iter(c["fitted"].values()))["stderr"],
@@ -84,16 +90,19 @@ def main(argv=None):
             f"{rep['base']['mass_flux']:.1f} (data {rep['data']['m_dot_measured']})")
         for n, c in cands.items():
             say(f"  {n:20s} {c['value']:.4g} +- {c['stderr']:.2g}   chi^2 {c['chi2']:.1f}")
-    a, b = (out[k]["candidates"].get("side_wall_friction") for k in ("shipped", "smooth_walls"))
-    verdict = dict(
-        mu_w_shipped=a and a["value"], mu_w_smooth=b and b["value"],
-        moves_the_right_way=bool(a and b and b["value"] < a["value"]),
-        same_first_cause=out["shipped"]["cause"] == out["smooth_walls"]["cause"],
-        twin_cause=out["smooth_walls"]["cause"])
-    say(f"\npair: side_wall_friction {verdict['mu_w_shipped']} (shipped) -> "
-        f"{verdict['mu_w_smooth']} (front/back walls smooth): "
-        f"{'the right way' if verdict['moves_the_right_way'] else 'NOT the right way'}; "
-        f"causes {out['shipped']['cause']} / {out['smooth_walls']['cause']}")
+    verdict = None
+    if len(out) == 2:
+        a, b = (out[k]["candidates"].get("side_wall_friction")
+                for k in ("shipped", "smooth_walls"))
+        verdict = dict(
+            mu_w_shipped=a and a["value"], mu_w_smooth=b and b["value"],
+            moves_the_right_way=bool(a and b and b["value"] < a["value"]),
+            same_first_cause=out["shipped"]["cause"] == out["smooth_walls"]["cause"],
+            twin_cause=out["smooth_walls"]["cause"])
+        say(f"\npair: side_wall_friction {verdict['mu_w_shipped']} (shipped) -> "
+            f"{verdict['mu_w_smooth']} (front/back walls smooth): "
+            f"{'the right way' if verdict['moves_the_right_way'] else 'NOT the right way'}; "
+            f"causes {out['shipped']['cause']} / {out['smooth_walls']['cause']}")
     if MPI.COMM_WORLD.rank == 0:
         print(json.dumps(dict(sets=out, verdict=verdict, case_overrides=args.set,
                               candidates=names), default=str))

@@ -54,13 +54,14 @@ import numpy as np
 from mpi4py import MPI
 
 from fempic.case import apply_overrides, case_to_toml, load_case, shipped_case
-from fempic.observe.measured import MeasuredData, read_measured
+from fempic.observe.measured import read_measured
 from fempic.run import run_case
 from fempic.study import diagnosis
 
-# the data beside the repository (../shared/data/dem_plate), or where FEMPIC_DEM_DATA points
+# the repository's copy of the DEM's files (tests/data/dem_plate, the same bytes as
+# ../shared/data/dem_plate), or where FEMPIC_DEM_DATA points
 DATA = Path(os.environ.get("FEMPIC_DEM_DATA", "")
-            or Path(__file__).resolve().parents[1].parent / "shared" / "data" / "dem_plate")
+            or Path(__file__).resolve().parents[1] / "tests" / "data" / "dem_plate")
 MODELS = {
     "paper": {},
     "mu_i": {"frictional.model": "mu_i", "frictional.no_slip": "obstacle",
@@ -69,7 +70,8 @@ MODELS = {
 
 ap = argparse.ArgumentParser(prog="demos/dem_plate.py", description=__doc__.splitlines()[0])
 ap.add_argument("--data", type=Path, default=DATA, metavar="DIR",
-                help="the DEM data directory (default ../shared/data/dem_plate)")
+                help="the DEM data directory (default tests/data/dem_plate, the "
+                     "repository's copy of ../shared/data/dem_plate)")
 ap.add_argument("--models", default=",".join(MODELS), help="models to run (paper,mu_i)")
 ap.add_argument("--out", type=Path, default=Path("results") / "dem_plate", metavar="DIR")
 ap.add_argument("--end", type=float, default=None, metavar="T", help="simulated time, s")
@@ -78,8 +80,8 @@ ap.add_argument("--reuse", action="store_true",
                 help="keep a model's earlier run in --out when it ran exactly this case")
 args = ap.parse_args()
 if not (args.data / "dem_plate.csv").is_file():
-    raise SystemExit(f"--data {args.data}: no dem_plate.csv there (the DEM data directory, "
-                     "../shared/data/dem_plate; or set FEMPIC_DEM_DATA)")
+    raise SystemExit(f"--data {args.data}: no dem_plate.csv there (the DEM data directory: "
+                     "tests/data/dem_plate or ../shared/data/dem_plate; or FEMPIC_DEM_DATA)")
 comm = MPI.COMM_WORLD
 say = print if comm.rank == 0 else (lambda *a, **k: None)
 base = load_case(shipped_case("dem_plate"), args.overrides
@@ -97,8 +99,7 @@ if unknown:
 
 # +
 Ho = base.geometry.outlet_height
-dem = read_measured(args.data / "dem_plate.csv")
-dem = MeasuredData(meta=dict(dem.meta), columns={**dem.columns, "y": dem.y - Ho})
+dem = read_measured(args.data / "dem_plate.csv").moved_y(-Ho)
 
 
 def _csv(path):

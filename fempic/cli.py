@@ -238,6 +238,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "--max-members) or K runs")
     p.add_argument("--max-members", type=int, default=8, metavar="K",
                    help="the largest ensemble --ensemble auto makes (default 8)")
+    p.add_argument("--window", type=_ensemble_arg, default="auto", metavar="auto|F",
+                   help="every run's sample window as a whole factor F on the case's: auto "
+                        "(default: as long as brings the simulation's point noise below the "
+                        "data's vy_err, at most --max-window; chosen before --ensemble) or F")
+    p.add_argument("--max-window", type=int, default=4, metavar="F",
+                   help="the longest window --window auto makes, x the case's (default 4)")
     p.add_argument("--max-causes", type=int, default=1, metavar="N",
                    help="set the cause at its fitted value and diagnose again, until no cause "
                         "or N causes (default 1)")
@@ -290,7 +296,7 @@ def _default_out(args) -> Path:
 
 
 def _ensemble_arg(text):
-    """--ensemble: "auto" or a whole number >= 1."""
+    """--ensemble, --window: "auto" or a whole number >= 1."""
     if text == "auto":
         return text
     try:

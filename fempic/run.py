@@ -16,6 +16,7 @@ cloud, one time series), PNG plots (profiles, field with zones, eps_p, m_dot(t))
 from __future__ import annotations
 
 import datetime
+import json
 import shutil
 import signal
 import sys
@@ -34,7 +35,7 @@ from fempic.observe import observables as obs
 from fempic.observe.output import FieldWriter, ParcelSeriesWriter, write_json
 from fempic.simulation import Simulation
 
-__all__ = ["run_case", "Observer", "summarise", "format_summary", "flux_window",
+__all__ = ["run_case", "extends", "Observer", "summarise", "format_summary", "flux_window",
            "OUTPUT_NAMES", "provenance"]
 
 #: what a run writes into its directory (an --out holding any of them is an earlier run's)
@@ -262,29 +263,57 @@ def _prepare_out(out: Path, comm, overwrite: bool, restart: bool):
     comm.barrier()
 
 
-def _restart_case(case: Case, meta: Mapping, run_dir, mesh: Mapping | None = None) -> None:
-    """The case of a restart must be the checkpoint's but for RESTART_KEYS and the solver
-    options (a run stopped by a solve that failed continues with other settings); mesh.file
-    may name another path to the checkpoint's mesh file (the same sha256: ``mesh``, the run's
-    mesh_record, against the checkpoint's)."""
+def _checkpoint_differences(case: Case, meta: Mapping, mesh: Mapping | None = None) -> list:
+    """The case keys (``section.key``) in which `case` differs from the case of a checkpoint's
+    meta; mesh.file counts as the same when it names a file of the checkpoint's sha256
+    (``mesh``, the run's mesh_record)."""
     from fempic.case import case_from_dict
     import tomllib
     data = tomllib.loads(meta["case_toml"])
     saved_sha = (meta.get("mesh") or {}).get("sha256")
     if saved_sha and mesh is not None and mesh.get("sha256") == saved_sha:
         data.setdefault("mesh", {})["file"] = case.mesh.file     # the same bytes
-    saved = case_from_dict(data)
-    a, b = case_to_dict(saved), case_to_dict(case)
-    differ = [f"{s}.{k}" for s in a for k in set(a[s]) | set(b[s])
-              if a[s].get(k) != b[s].get(k) and f"{s}.{k}" not in RESTART_KEYS
-              and s != "solver"]
+    a, b = case_to_dict(case_from_dict(data)), case_to_dict(case)
+    return sorted(f"{s}.{k}" for s in set(a) | set(b)
+                  for k in set(a.get(s, {})) | set(b.get(s, {}))
+                  if a.get(s, {}).get(k) != b.get(s, {}).get(k))
+
+
+def _restart_case(case: Case, meta: Mapping, run_dir, mesh: Mapping | None = None) -> None:
+    """The case of a restart must be the checkpoint's but for RESTART_KEYS and the solver
+    options (a run stopped by a solve that failed continues with other settings); mesh.file
+    may name another path to the checkpoint's mesh file (the same sha256: ``mesh``, the run's
+    mesh_record, against the checkpoint's)."""
+    differ = [k for k in _checkpoint_differences(case, meta, mesh)
+              if k not in RESTART_KEYS and not k.startswith("solver.")]
     if differ:
         raise CaseError(f"--restart {run_dir}: the case differs from the checkpoint's in "
-                        f"{', '.join(sorted(differ))}; a restart may change only "
+                        f"{', '.join(differ)}; a restart may change only "
                         f"{', '.join(RESTART_KEYS)} and the [solver.*] options")
     if case.time.end < meta["t"] - 1e-12:
         raise CaseError(f"time.end = {case.time.end:g}: the checkpoint is at t = {meta['t']:g} "
                         "s; a restart continues to a later time.end")
+
+
+#: the keys in which a run may differ from a checkpoint it continues by itself (`extends`)
+EXTEND_KEYS = ("time.end", "time.sample_window")
+
+
+def extends(case: Case, run_dir, ranks: int) -> bool:
+    """Whether the checkpoint in run_dir was written by a run of `case` but for EXTEND_KEYS (a
+    shorter time.end, another sample window), on `ranks` ranks, at t <= case.time.end: then
+    run_case(case, restart=run_dir) makes the run without its first part again.  The
+    observers keep every camera frame from t = 0, so the profiles and m_dot over any window
+    equal an uninterrupted run's; the field grid's blocks, sized from the sample window, are
+    the checkpoint's up to its time."""
+    f = Path(run_dir) / CHECKPOINT / "checkpoint.json"
+    try:
+        meta = json.loads(f.read_text())
+        differ = _checkpoint_differences(case, meta)
+    except (OSError, ValueError, KeyError, CaseError):
+        return False
+    return (meta.get("ranks") == ranks and meta["t"] <= case.time.end + 1e-12
+            and all(k in EXTEND_KEYS for k in differ))
 
 
 class _Signals:
@@ -313,7 +342,8 @@ class _Signals:
 
 
 def run_case(case: Case, out_dir=None, comm=MPI.COMM_WORLD, progress=True, write_fields=True,
-             overwrite=False, restart=None, strict=False, argv=None, write_plots=True):
+             overwrite=False, restart=None, strict=False, argv=None, write_plots=True,
+             end_checkpoint=None):
     """Run `case`; write the outputs to out_dir (if given); return the summary dict.
 
     write_fields: the XDMF time series (fields.xdmf, parcels.xdmf); write_plots: the PNGs
@@ -321,8 +351,9 @@ def run_case(case: Case, out_dir=None, comm=MPI.COMM_WORLD, progress=True, write
     restart: a run directory with a checkpoint to continue from (the outputs go there too);
     overwrite: replace the outputs of an earlier run in out_dir (else that is a CaseError);
     strict: a solve that does not converge stops the run (SolverError, as a diverged gas
-    solve always does).  SIGTERM / SIGINT write a checkpoint and a partial summary, then raise
-    RunInterrupted."""
+    solve always does); end_checkpoint: write a checkpoint at the end (default: when the case
+    writes them, output.checkpoint_every > 0).  SIGTERM / SIGINT write a checkpoint and a
+    partial summary, then raise RunInterrupted."""
     t_wall = _time.perf_counter()
     if restart is not None:
         out_dir = restart if out_dir is None else out_dir
@@ -427,7 +458,7 @@ def run_case(case: Case, out_dir=None, comm=MPI.COMM_WORLD, progress=True, write
                                     refresh=False)
     if bar is not None:
         bar.close()
-    if case.output.checkpoint_every > 0:
+    if end_checkpoint or (end_checkpoint is None and case.output.checkpoint_every > 0):
         checkpoint()
     return _finish(sim, observer, out, case, prov, t_wall, fields, parcels_out, write_plots)
 

@@ -137,12 +137,6 @@ def test_diagnose_demo(tmp_path):
         _check_run(out / "runs" / d, study=True)
 
 
-DEM_DATA = Path(os.environ.get("FEMPIC_DEM_DATA", "") or ROOT.parent / "shared" / "data" /
-                "dem_plate")
-
-
-@pytest.mark.skipif(not (DEM_DATA / "dem_plate.csv").is_file(),
-                    reason="the DEM data (../shared/data/dem_plate) is not beside the repository")
 def test_dem_plate_demo(tmp_path):
     """Both models on the DEM's channel, tiny (40 steps on its own 4 mm cells): each run's
     ledger and meter (as above), and the comparison's files with a row per model; the DEM's own

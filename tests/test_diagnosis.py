@@ -587,7 +587,7 @@ def test_a_noisy_model_is_averaged_over_a_seed_ensemble(hidden, tmp_path):
     precise = MeasuredData(meta=meta, columns=cols)
     rep = diagnosis.diagnose(case, precise, tmp_path / "o", names=["p_s"], refine=0,
                              max_runs=0, runs_dir=out / "runs", log=lambda s: None,
-                             max_members=2)
+                             max_members=2, window=1)
     nz = rep["noise"]
     print("\n", {k: nz[k] for k in ("s_sim_one_run", "s_sim", "s_sim_ensemble_pair",
                                       "data_error", "members")})
@@ -599,3 +599,74 @@ def test_a_noisy_model_is_averaged_over_a_seed_ensemble(hidden, tmp_path):
     assert rep["cause"] == "p_s"
     assert (out / "runs" / "base.x2" / "profiles.csv").is_file()
     assert "seed ensemble of 2 runs" in diagnosis.report_md(rep, "case.toml")
+
+
+
+def test_a_longer_window_is_tried_on_the_base_pair_and_kept_only_if_it_averages(hidden,
+                                                                                 tmp_path):
+    """Data more precise than one run (vy_err 0.1 %): `--window auto` first tries a sample
+    window 2x the case's (--max-window 2) on the base and its re-seed, each continued from
+    its own run's checkpoint (the added 0.05 s only), and keeps it for every run when it buys
+    more noise per run time, t_run(2) s_2^2 < t_run(1) s_1^2, else keeps the case's window.
+    Either way diagnosis.json records both noises and the decision follows that rule; a window
+    kept is every run's (the probe's directory p_s=...w2, its sample window 0.1 s)."""
+    import json
+    from fempic.study.effects import split_effects
+    case, data, out = hidden
+    rows = diagnosis.profile_rows(out / "truth" / "p_s=10")
+    cols, meta = diagnosis.camera_sample(rows, data["p_s=10"].meta["mass_flux"], 0.001,
+                                         np.random.default_rng(9),
+                                         camera=split_effects({"p_s": 10.0})[1])
+    rep = diagnosis.diagnose(case, MeasuredData(meta=meta, columns=cols), tmp_path / "o",
+                             names=["p_s"], refine=0, max_runs=0, runs_dir=out / "runs",
+                             log=lambda s: None, ensemble=1, max_window=2)
+    nz = rep["noise"]
+    tried = nz["window_tried"]
+    print("\n", {k: nz[k] for k in ("s_sim_case_window", "window_tried", "window_factor",
+                                      "s_sim_one_run")})
+    assert tried["factor"] == 2
+    t1, t2 = case.time.end, case.time.end + case.time.sample_window
+    assert tried["pays"] == (t2 * tried["s_sim"] ** 2 < t1 * nz["s_sim_case_window"] ** 2)
+    ext = json.loads((out / "runs" / "base.w2" / "summary.json").read_text())
+    assert ext["provenance"]["restarted_from"]["t"] == pytest.approx(case.time.end)
+    if tried["pays"]:
+        assert nz["window_factor"] == 2 and nz["s_sim_one_run"] == tried["s_sim"]
+        assert nz["sample_window"] == pytest.approx(2 * case.time.sample_window)
+        probe = [d for d in (out / "runs").iterdir() if d.name.startswith("p_s=")
+                 and d.name.endswith(".w2")]
+        assert probe and (probe[0] / "study_run.json").is_file()
+    else:
+        assert nz["window_factor"] == 1 and nz["s_sim_one_run"] == nz["s_sim_case_window"]
+        assert "was not lengthened" in diagnosis.report_md(rep, "case.toml")
+
+# ------------------------------------------------------------ data that no MP-PIC model made
+# The DEM of tests/data/dem_plate (LIGGGHTS, 2 mm beads round a plate, the real 32 mm slot,
+# G = 208.4 kg/(m^2 s)), and the paper's model as given on its channel: no front/back wall
+# friction (walls.mu_w = 0), a parcel per 4 beads, 1 ms steps, 0.4 s (~20 s a run).
+
+DEM_DATA = Path(__file__).parent / "data" / "dem_plate" / "dem_plate.csv"
+DEM_CHEAP = ["walls.mu_w=0.0", "time.dt=1e-3", "particles.per_parcel=4.0",
+             "projection.length=0.008", "time.end=0.4", "time.sample_window=0.2"]
+
+
+def test_a_several_fold_flux_error_on_dem_data_is_not_put_on_the_camera(tmp_path):
+    """The paper's model on the DEM's channel discharges several times too fast (m_dot ~1500
+    against the DEM's 208.4: more than 5x).  A camera effect can scale, shift or smooth the
+    profiles, but the flux is weighed, not seen: the diagnosis must name a cause, and a
+    solver one (a parameter or physics), not a measurement effect, however well one fits the
+    profiles' shape.  Candidates: the front/back wall friction (what slows a bead flow in a
+    gap of three beads; screened on its probe, not refined) and every measurement effect
+    (exact, no runs)."""
+    from fempic.observe.measured import read_measured
+    from fempic.study.effects import EFFECTS
+    case = load_case("demos/cases/dem_plate.toml", DEM_CHEAP)
+    data = read_measured(DEM_DATA).moved_y(-case.geometry.outlet_height)
+    rep = diagnosis.diagnose(case, data, tmp_path / "o",
+                             names=["side_wall_friction", "piv_scale", "piv_offset",
+                                    "piv_window"],
+                             refine=0, max_runs=0, ensemble=1, window=1, log=lambda s: None)
+    print("\n", rep["cause"], rep["fitted"], rep["base"]["mass_flux"],
+          [(c["name"], round(c["chi2"], 1)) for c in rep["candidates"]])
+    assert rep["base"]["mass_flux"] > 5 * data.mass_flux
+    assert rep["cause"] != "none"
+    assert EFFECTS[rep["cause"]].kind != "measurement"

@@ -75,6 +75,34 @@ def test_restart_continues_exactly_as_the_uninterrupted_run(tmp_path):
 
 
 @pytest.mark.mpi
+def test_a_study_run_goes_on_from_the_checkpoint_of_a_shorter_one(tmp_path):
+    """A study's run (runner.run_one) of a case whose run to an earlier time.end, with a
+    shorter sample window, left its checkpoint in the run directory continues from it
+    (fempic.run.extends), and its profiles and m_dot over the longer window are the
+    uninterrupted run's bytes (the camera keeps every frame from t = 0).  A case that differs
+    in another key, or another rank count, is made from t = 0."""
+    from fempic.case import apply_overrides
+    from fempic.run import extends
+    from fempic.study import runner as runs
+    from fempic.study.diagnosis import extended_case
+    short = load_case(SMALL, ["mesh.size=0.004", "output.checkpoint_every=0.02",
+                              "time.end=0.04", "time.sample_window=0.02"])
+    longer = extended_case(short, 2)
+    assert (longer.time.end, longer.time.sample_window) == pytest.approx((0.06, 0.04))
+    part, full = tmp_path / "part", tmp_path / "full"
+    runs.run_one(short, part)
+    assert extends(longer, part, 1) and not extends(longer, part, 2)
+    assert not extends(apply_overrides(longer, {"stress.p_s": 90.0}), part, 1)
+    runs.run_one(longer, part)
+    runs.run_one(longer, full)
+    assert json.loads((part / "summary.json").read_text())["provenance"][
+        "restarted_from"]["step"] == 80
+    assert "restarted_from" not in json.loads((full / "summary.json").read_text())["provenance"]
+    for name in ("profiles.csv", "m_dot.csv"):
+        assert (part / name).read_bytes() == (full / name).read_bytes(), name
+    assert not extends(short, part, 1)          # the checkpoint is past the short run's end
+
+
 def test_restart_on_two_ranks(tmp_path):
     mpirun = shutil.which("mpirun")
     if mpirun is None:

@@ -69,6 +69,12 @@ class MeasuredData:
     def write(self, path):
         write_measured(path, self.columns, self.meta)
 
+    def moved_y(self, dy):
+        """The same data with every y moved by dy (into another frame: the DEM's z = 0 is the
+        slot, fempic's y = 0 the top of the discharge section, dy = -outlet_height)."""
+        return MeasuredData(meta=dict(self.meta), columns={**self.columns, "y": self.y + dy},
+                            path=self.path)
+
 
 def _open(path):
     """A text file for reading, or MeasuredDataError naming it (missing, a directory, not

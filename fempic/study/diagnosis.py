@@ -144,6 +144,32 @@ def compare_cmd(args):
 CAUSE_P = 0.01                  # a cause must beat chance at this level over all candidates
 CONFOUND_CHI2 = 3.841           # scipy.stats.chi2.ppf(0.95, 1): indistinguishable from the best
 MAX_MEMBERS = 8                 # the largest seed ensemble `--ensemble auto` makes of a model
+MAX_WINDOW = 4                  # the longest sample window `--window auto` makes, x the case's
+
+
+def extended_case(case, w):
+    """The case with a sample window w times the case's and the run longer by the part
+    added: the window keeps its start, so a run of the case continues into it."""
+    T = case.time.sample_window
+    return apply_overrides(case, {"time.end": case.time.end + (w - 1) * T,
+                                  "time.sample_window": w * T})
+
+
+def _extend_jobs(jobs, w):
+    """The jobs with the sample window w times longer, each in run_dir.w<w>, started from the
+    checkpoint of the job's own run where there is one (fempic.run.extends: only the part
+    added is run)."""
+    import shutil
+    from fempic.run import CHECKPOINT
+    out = [(extended_case(c, w), Path(d).with_name(f"{Path(d).name}.w{w}")) for c, d in jobs]
+    if MPI.COMM_WORLD.rank == 0:
+        for (_, d), (_, d2) in zip(jobs, out):
+            src = Path(d) / CHECKPOINT
+            if src.is_dir() and not (d2 / CHECKPOINT).exists():
+                d2.mkdir(parents=True, exist_ok=True)
+                shutil.copytree(src, d2 / CHECKPOINT)
+    MPI.COMM_WORLD.barrier()
+    return out
 
 
 def correlation_length(case):
@@ -166,7 +192,8 @@ def solver_candidates(case, names=None):
 
 def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3, max_runs=4,
              runs_dir=None, log=print, camera=None, exclude=(), base_dirs=None, free=(),
-             resolution_check=None, ensemble="auto", max_members=MAX_MEMBERS):
+             resolution_check=None, ensemble="auto", max_members=MAX_MEMBERS, window="auto",
+             max_window=MAX_WINDOW):
     """The diagnosis of `case` against `measured` (MeasuredData); runs go to runs_dir (default
     out/runs), where earlier runs of the same cases are reused.  run(case, dir) ->
     run_summary: how one case is run (default fempic.study.runner.runner(reuse=True), the first
@@ -181,11 +208,15 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     (``_direction`` of the diagnosis that named them; Metric.with_free); resolution_check: a
     factor F > 1: the base case is run once more with mesh.size / F and time.dt / F, and the
     difference of the two runs, the model's own discretisation error, is a free direction of
-    the metric (no candidate is credited for what a finer model would change); ensemble: the
-    seed ensemble each model evaluation averages, "auto" (`members_for`: as many members as
-    bring the simulation's point noise s_sim, measured on the base and its re-seed, below the
-    data's own error, at most max_members) or a number of members.  Returns the diagnosis.json
-    dict (interfaces.md)."""
+    the metric (no candidate is credited for what a finer model would change); window: the
+    sample window of every run, as a whole factor on the case's, "auto" (as long as brings
+    the simulation's point noise s_sim, measured on the base and its re-seed, below the
+    data's own error, at most max_window: the noise of a time mean falls as 1 / sqrt(window);
+    the first runs are then continued from their checkpoints, `extended_case`) or a factor;
+    ensemble: the seed ensemble each model evaluation averages, "auto" (`members_for`: as
+    many members as bring s_sim at the chosen window below the data's error, at most
+    max_members) or a number of members.  A longer window comes first: it costs the added
+    time only, a member the whole run.  Returns the diagnosis.json dict (interfaces.md)."""
     from fempic.study import runner as runs
     for what, v in (("--refine", refine), ("--max-runs", max_runs)):
         if not isinstance(v, int) or v < 0:
@@ -199,6 +230,11 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         raise CaseError(f"--ensemble {ensemble!r}: must be auto or a whole number >= 1")
     if not isinstance(max_members, int) or max_members < 1:
         raise CaseError(f"--max-members {max_members!r}: must be a whole number >= 1")
+    if not (window == "auto" or (isinstance(window, int) and window >= 1)):
+        raise CaseError(f"--window {window!r}: must be auto or a whole number >= 1 (a factor "
+                        "on the case's time.sample_window)")
+    if not isinstance(max_window, int) or max_window < 1:
+        raise CaseError(f"--max-window {max_window!r}: must be a whole number >= 1")
     batch_run = run                         # None: the first batch in worker processes
     run = run or runs.runner(reuse=True)
     if MPI.COMM_WORLD.rank != 0:
@@ -251,19 +287,55 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     # earlier runs are reused; the others run as many at once as cores (serially launched)
     # or one after the other on all ranks (mpirun); a run failing twice drops its candidate
     sums = runs.run_many(jobs, log=log, run=batch_run, tolerate=True, reuse=True)
+
+    def base_ok(what, jobs, sums):
+        for k in (0, 1):
+            if "failed" in sums[k]:
+                raise RunFailed(f"diagnose: the base case's {what} ({jobs[k][1]}) failed, so "
+                                f"nothing can be compared: {sums[k]['failed']}", jobs[k][1])
+
+    def s_one_run(jobs, sums):
+        one = [Model(sample(profiles_of(d), pts, camera), r["m_dot"])
+               for (_, d), r in zip(jobs[:2], sums[:2])]
+        return s_sim_pooled([one], pts)
+    base_ok("run", jobs, sums)
+    # the simulation's noise against the data's own error: a longer sample window for every
+    # run, then a seed ensemble for every model evaluation, when one run is noisier than the data
+    s_data = data_error(pts)
+    s_case = s_single = s_one_run(jobs, sums)
+    w = members_for(s_case, s_data, max_window) if window == "auto" else window
+    tried = None
+    if w > 1 and window == "auto":
+        # tried on the base and its re-seed first: a state that lasts longer than the run (a
+        # flow that settles differently with another seed) is not averaged by a longer window,
+        # only by an ensemble.  The window is kept if it buys more noise per run time:
+        # t_run(w) s_w^2 < t_run(1) s_1^2 (a stationary noise gives s_w = s_1 / sqrt(w))
+        pair = _extend_jobs(jobs[:2], w)
+        pair_sums = runs.run_many(pair, log=log, run=batch_run, tolerate=True, reuse=True)
+        base_ok(f"run with a {w}x window", pair, pair_sums)
+        s_w = s_one_run(pair, pair_sums)
+        t1 = case.time.end
+        tw = pair[0][0].time.end
+        tried = dict(factor=w, s_sim=s_w, pays=bool(tw * s_w ** 2 < t1 * s_case ** 2))
+        if not tried["pays"]:
+            log(f"diagnose: over a {w}x window one run's s_sim is {s_w:.3g} (over the case's: "
+                f"{s_case:.3g}): the longer window does not average this noise; the case's "
+                "window is kept")
+            w = 1
+    if w > 1:
+        log(f"diagnose: s_sim {s_case:.3g} of one run against the data's {s_data:.3g}: every "
+            f"run's sample window is {w}x the case's ({w * case.time.sample_window:g} s); the "
+            "runs made go on from their checkpoints")
+        jobs = _extend_jobs(jobs, w)
+        case, reseed = jobs[0][0], jobs[1][0]
+        fine_job = jobs[-1] if fine_job is not None else None
+        sums = runs.run_many(jobs, log=log, run=batch_run, tolerate=True, reuse=True)
+        base_ok(f"run with a {w}x window", jobs, sums)
+        s_single = s_one_run(jobs, sums)
     fine_sum = None
     if fine_job is not None:            # the finer base: not a candidate's run
         jobs.pop()
         fine_sum = sums.pop()
-    for k in (0, 1):
-        if "failed" in sums[k]:
-            raise RunFailed(f"diagnose: the base case's run ({jobs[k][1]}) failed, so nothing "
-                            f"can be compared: {sums[k]['failed']}", jobs[k][1])
-    # the simulation's noise against the data's own error: a seed ensemble for every model
-    # evaluation when one run is noisier than the data
-    one = [Model(sample(profiles_of(d), pts, camera), r["m_dot"])
-           for (_, d), r in zip(jobs[:2], sums[:2])]
-    s_single, s_data = s_sim_pooled([one], pts), data_error(pts)
     members = members_for(s_single, s_data, max_members) if ensemble == "auto" else ensemble
     if members > 1:
         log(f"diagnose: s_sim {s_single:.3g} of one run against the data's {s_data:.3g}: "
@@ -455,7 +527,8 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
                   values={n: q for n, q in cands.items()}),
         noise=dict(s_sim=s_sim, s_sim_m_dot=s_sim_m, s_level=s_level, discretisation=disc,
                    s_sim_one_run=s_single, s_sim_ensemble_pair=s_pair, data_error=s_data,
-                   members=members,
+                   members=members, window_factor=w, sample_window=case.time.sample_window,
+                   s_sim_case_window=s_case, window_tried=tried,
                    s_sim_below_data=bool(s_data is None or s_sim <= s_data),
                    s_sim_short_by=(None if s_data is None or s_sim <= s_data
                                    else s_sim / s_data),
@@ -484,7 +557,8 @@ def diagnose_causes(case, measured, out, max_causes=1, runs_dir=None, log=print,
     their measured responses (Metric.with_free): each candidate is fitted together with small
     moves of them, the base case too, so a new cause must explain what moving the old ones
     cannot, and the old ones are moved to where the new cause leaves them (``adjusted``).
-    A cause set is not tried again.  With max_causes > 1, once the last cause is set the values
+    A cause set is not tried again; the sample window the first step chose is every later
+    step's.  With max_causes > 1, once the last cause is set the values
     are polished: while the base case's own fit moves a cause by more than its stderr, the
     moves are applied and the case run again (at most POLISH_RUNS times, base and re-seed each:
     Gauss-Newton steps on the measured responses, each checked by a run), so every value
@@ -503,12 +577,17 @@ def diagnose_causes(case, measured, out, max_causes=1, runs_dir=None, log=print,
         raise CaseError(f"--max-causes {max_causes!r}: must be a whole number >= 1")
     runs_dir = Path(runs_dir) if runs_dir is not None else Path(out) / "runs"
     camera, solver, free, steps = {}, {}, [], []
-    named, state = {}, dict(base_dirs=None, runs=runs_dir)
+    named, state = {}, dict(base_dirs=None, runs=runs_dir, case=case)
 
     def step(**extra):
-        rep = diagnose(apply_effects(case, solver), measured, out, runs_dir=state["runs"],
-                       log=log, camera=camera, exclude=(*camera, *solver),
-                       base_dirs=state["base_dirs"], free=free, **{**kw, **extra})
+        rep = diagnose(apply_effects(state["case"], solver), measured, out,
+                       runs_dir=state["runs"], log=log, camera=camera,
+                       exclude=(*camera, *solver), base_dirs=state["base_dirs"], free=free,
+                       **{**kw, **extra})
+        if len(steps) == 0 and rep["noise"]["window_factor"] > 1:
+            # every later step runs over the window the first chose
+            state["case"] = extended_case(case, rep["noise"]["window_factor"])
+            kw["window"] = 1
         steps.append(rep)
         return rep
 
@@ -709,15 +788,25 @@ def _noise_md(noise):
     K, s1, s, sd = (noise.get(k) for k in ("members", "s_sim_one_run", "s_sim", "data_error"))
     if K is None:
         return ""
-    each = ("one run" if K == 1 else f"the mean of a seed ensemble of {K} runs (one run: "
-            f"{s1:.3g})")
+    w, T, s0 = (noise.get(k) for k in ("window_factor", "sample_window", "s_sim_case_window"))
+    runs = "run" if K == 1 else f"seed ensemble of {K} runs"
+    each = f"one {runs}" if K == 1 else f"the mean of a {runs}"
+    if w and w > 1:
+        each += (f" over a sample window of {T:.3g} s, {w}x the case's (one run: s_sim "
+                 f"{s0:.3g} over the case's window, {s1:.3g} over this one)")
+    elif K > 1:
+        each += f" (one run: {s1:.3g})"
+    tried = noise.get("window_tried")
+    if tried and not tried["pays"]:
+        each += (f"; a {tried['factor']}x longer window was tried on the base and its "
+                 f"re-seed and gave s_sim {tried['s_sim']:.3g} against {s0:.3g}: the noise "
+                 "lasts longer than the run, so the window was not lengthened")
     if sd is None:
         return (f"Each model evaluation is {each}, s_sim {s:.3g}; the data give no vy_err, so "
                 "the simulation's noise is not compared with theirs.")
     verdict = ("below the data's own error" if s <= sd else
                f"above the data's own error, by {s / sd:.2g}x: {math.ceil((s1 / sd) ** 2)} "
-               "members (or a window that much longer) would bring it below; the fit's "
-               "errors include it")
+               "members would bring it below; the fit's errors include it")
     return f"Each model evaluation is {each}: s_sim {s:.3g}, {verdict} ({sd:.3g})."
 
 
@@ -812,7 +901,8 @@ def diagnose_cmd(args):
                           names=args.candidates, hold_out=args.hold_out, refine=args.refine,
                           max_runs=args.max_runs, runs_dir=args.runs,
                           resolution_check=args.resolution_check, ensemble=args.ensemble,
-                          max_members=args.max_members)
+                          max_members=args.max_members, window=args.window,
+                          max_window=args.max_window)
     models = rep.pop("_models")
     if MPI.COMM_WORLD.rank == 0:
         write_json(args.out / "diagnosis.json", rep)

@@ -96,13 +96,17 @@ def run_summary(summary: Mapping[str, Any], profile=None, run_dir=None) -> dict:
 
 def run_one(case: Case, run_dir, comm=None, progress=False) -> dict:
     """Run `case` in this process (fempic.run.run_case, no XDMF time series, no PNGs) ->
-    run_summary(...);
-    the run directory keeps the record `cached` reads: case.toml and study_run.json."""
+    run_summary(...).  The run ends with a checkpoint, and a run of the same case to an
+    earlier time.end (or with another sample window) whose checkpoint is in run_dir is
+    continued from it (fempic.run.extends), not made again from t = 0.  The run directory
+    keeps the record `cached` reads: case.toml and study_run.json."""
     from mpi4py import MPI
-    from fempic.run import run_case
+    from fempic.run import extends, run_case
     comm = MPI.COMM_WORLD if comm is None else comm
+    go_on = comm.bcast(extends(case, run_dir, comm.size) if comm.rank == 0 else None, root=0)
     summary = run_case(case, run_dir, comm=comm, progress=progress, write_fields=False,
-                       write_plots=False, overwrite=True)
+                       write_plots=False, overwrite=True, restart=run_dir if go_on else None,
+                       end_checkpoint=True)
     out = None
     if comm.rank == 0:
         out = run_summary(summary, read_profile(run_dir, mid_line(case)), run_dir)
