@@ -232,18 +232,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the base case once more with mesh.size / F and time.dt / F and "
                         "count the difference, the model's discretisation error, out of every "
                         "candidate's fit (F > 1; default: no such run)")
-    p.add_argument("--ensemble", type=_ensemble_arg, default="auto", metavar="auto|K",
-                   help="seed ensemble per model evaluation: auto (default: as many runs as "
-                        "bring the simulation's point noise below the data's vy_err, at most "
-                        "--max-members) or K runs")
-    p.add_argument("--max-members", type=int, default=8, metavar="K",
-                   help="the largest ensemble --ensemble auto makes (default 8)")
-    p.add_argument("--window", type=_ensemble_arg, default="auto", metavar="auto|F",
-                   help="every run's sample window as a whole factor F on the case's: auto "
-                        "(default: as long as brings the simulation's point noise below the "
-                        "data's vy_err, at most --max-window; chosen before --ensemble) or F")
-    p.add_argument("--max-window", type=int, default=4, metavar="F",
-                   help="the longest window --window auto makes, x the case's (default 4)")
+    # the averaging of each model evaluation: a longer window (tried first), then an ensemble
+    for flag, cap, letter, default, what in (
+            ("--window", "--max-window", "F", 4,
+             "every run's sample window as a whole factor F on the case's: auto (default: "
+             "as long as brings the simulation's point noise below the data's vy_err, tried "
+             "on the base pair and kept if it averages the noise)"),
+            ("--ensemble", "--max-members", "K", 8,
+             "a seed ensemble of K runs per model evaluation: auto (default: as many as bring "
+             "the simulation's point noise below the data's vy_err)")):
+        p.add_argument(flag, type=_auto_or_whole, default="auto", metavar=f"auto|{letter}",
+                       help=f"{what}, at most {cap}; or {letter}")
+        p.add_argument(cap, type=int, default=default, metavar=letter,
+                       help=f"the largest {letter} {flag} auto makes (default {default})")
     p.add_argument("--max-causes", type=int, default=1, metavar="N",
                    help="set the cause at its fitted value and diagnose again, until no cause "
                         "or N causes (default 1)")
@@ -295,7 +296,7 @@ def _default_out(args) -> Path:
     return Path("results") / f"{stem}{suffix}"
 
 
-def _ensemble_arg(text):
+def _auto_or_whole(text):
     """--ensemble, --window: "auto" or a whole number >= 1."""
     if text == "auto":
         return text

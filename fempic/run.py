@@ -304,8 +304,9 @@ def extends(case: Case, run_dir, ranks: int) -> bool:
     shorter time.end, another sample window), on `ranks` ranks, at t <= case.time.end: then
     run_case(case, restart=run_dir) makes the run without its first part again.  The
     observers keep every camera frame from t = 0, so the profiles and m_dot over any window
-    equal an uninterrupted run's; the field grid's blocks, sized from the sample window, are
-    the checkpoint's up to its time."""
+    are an uninterrupted run's (to the solvers' tolerance: the checkpoint renewed GAMG's
+    set-up); the field grid's blocks, sized from the sample window, are the checkpoint's up
+    to its time."""
     f = Path(run_dir) / CHECKPOINT / "checkpoint.json"
     try:
         meta = json.loads(f.read_text())

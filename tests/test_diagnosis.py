@@ -257,6 +257,7 @@ def test_the_gain_without_held_out_lines():
 TINY_DIAG = ["time.end=0.1", "time.sample_window=0.05", "mesh.size=0.004"]
 HIDDEN = {"none": {}, "p_s=10": {"p_s": 10.0},
           "side_wall_friction=0.3": {"side_wall_friction": 0.3},
+          "granular_rheology=0.3": {"granular_rheology": 0.3},
           "piv_scale=0.85": {"piv_scale": 0.85}}
 
 
@@ -327,6 +328,24 @@ def test_missing_physics_is_found_and_fitted(hidden):
     assert rep["fitted"]["side_wall_friction"]["value"] == pytest.approx(0.3, rel=0.1)
     g = rep["gain"]
     assert g["held_out_delta_before"] > 1.0 and g["held_out_delta_after"] < 0.12
+
+
+def test_a_hidden_granular_rheology_is_named_and_its_mu_s_recovered(hidden):
+    """The dense granular rheology mu(I) hidden with mu_s = 0.3 (mu_2, I_0 the glass beads';
+    the case has no frictional stress: missing physics; the flux halves): the diagnosis names
+    granular_rheology, not the Coulomb bed that has the same pressure-proportional yield
+    (frictional_stress, the rate-independent limit, fits it too: the chi^2 between them is
+    the rate dependence), and fits mu_s to within 10 % (the relative bound of the other
+    physics effect, for the same reason: at half the flux the run-to-run noise at the fit is
+    larger than the base's); Delta on the held-out line falls from ~80 % to below 10 % (the
+    data's noise, 2 %, plus the runs' at mu_s 0.3)."""
+    rep = _diagnose(hidden, "granular_rheology=0.3")
+    print("\n", rep["cause"], rep["fitted"], rep["gain"],
+          [(c["name"], round(c["chi2"], 1)) for c in rep["candidates"][:3]])
+    assert rep["cause"] == "granular_rheology", rep["candidates"][:3]
+    assert rep["fitted"]["granular_rheology"]["value"] == pytest.approx(0.3, rel=0.1)
+    g = rep["gain"]
+    assert g["held_out_delta_before"] > 0.5 and g["held_out_delta_after"] < 0.10
 
 
 def test_measurement_effect_is_found_without_a_run(hidden):
@@ -436,6 +455,8 @@ def test_diagnose_command_writes_the_interface_files(hidden, tmp_path):
                  "--max-causes", "0", "--out", str(tmp_path / "bad")]) == 2
     assert main(["diagnose", "demos/cases/cylinder_small.toml", *sets, "--measured", str(csv),
                  "--resolution-check", "1", "--out", str(tmp_path / "bad")]) == 2
+    assert main(["diagnose", "demos/cases/cylinder_small.toml", *sets, "--measured", str(csv),
+                 "--max-window", "0", "--out", str(tmp_path / "bad")]) == 2
 
 
 def test_a_candidate_whose_runs_fail_is_dropped_and_reported(hidden, tmp_path):

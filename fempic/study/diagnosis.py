@@ -209,14 +209,16 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     factor F > 1: the base case is run once more with mesh.size / F and time.dt / F, and the
     difference of the two runs, the model's own discretisation error, is a free direction of
     the metric (no candidate is credited for what a finer model would change); window: the
-    sample window of every run, as a whole factor on the case's, "auto" (as long as brings
-    the simulation's point noise s_sim, measured on the base and its re-seed, below the
-    data's own error, at most max_window: the noise of a time mean falls as 1 / sqrt(window);
-    the first runs are then continued from their checkpoints, `extended_case`) or a factor;
-    ensemble: the seed ensemble each model evaluation averages, "auto" (`members_for`: as
-    many members as bring s_sim at the chosen window below the data's error, at most
-    max_members) or a number of members.  A longer window comes first: it costs the added
-    time only, a member the whole run.  Returns the diagnosis.json dict (interfaces.md)."""
+    sample window of every run, as a whole factor F on the case's (`extended_case`), "auto"
+    (F = ceil((s_sim / s_data)^2), at most max_window, s_sim the simulation's point noise
+    measured on the base and its re-seed: what brings a stationary noise, which falls as
+    1 / sqrt(window), below the data's own error; tried on the base and its re-seed, each
+    continued from its checkpoint, and kept for every run only if t_run(F) s_F^2 <
+    t_run(1) s_1^2) or a factor; ensemble: the seed ensemble each model evaluation averages,
+    "auto" (`members_for`: as many members as bring s_sim over the window chosen below the
+    data's error, at most max_members) or a number of members.  The window comes first: it
+    costs the added time only, a member the whole run.  Returns the diagnosis.json dict
+    (interfaces.md)."""
     from fempic.study import runner as runs
     for what, v in (("--refine", refine), ("--max-runs", max_runs)):
         if not isinstance(v, int) or v < 0:
