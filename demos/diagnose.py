@@ -60,6 +60,9 @@ parser.add_argument("--refine", type=int, default=2, help="candidates refined by
 parser.add_argument("--max-runs", type=int, default=2, help="refining runs per candidate (2)")
 parser.add_argument("--candidates", default=None, metavar="N1,N2",
                     help="candidates to try (default: every one that applies)")
+for flag in ("--window", "--ensemble"):
+    parser.add_argument(flag, default="auto", type=lambda t: t if t == "auto" else int(t),
+                        metavar="auto|N", help="as fempic diagnose's (default auto)")
 args, _ = parser.parse_known_args()
 comm = MPI.COMM_WORLD
 say = print if comm.rank == 0 else (lambda *a, **k: None)
@@ -90,7 +93,9 @@ measured = read_measured(out / "hidden.csv")
 #
 # 1. every second measured line is held out; the fit uses the others and m_dot;
 # 2. the noise: the camera's vy_err, the simulation's own (base run against a re-seeded base
-#    run), and the simulation's flux level as one correlated mode;
+#    run), and the simulation's flux level as one correlated mode; when one run is noisier
+#    than the data, a longer window is tried and every model evaluation may be a seed
+#    ensemble (`--window`, `--ensemble`);
 # 3. one probe run per parameter/physics candidate, scored on the straight line through its
 #    two runs; measurement candidates fitted exactly on the base run (no run);
 # 4. the best few refined with real runs at the minimum of chi^2;
@@ -100,7 +105,8 @@ measured = read_measured(out / "hidden.csv")
 # +
 names = args.candidates.split(",") if args.candidates else None
 rep = diagnosis.diagnose(case, measured, out, run=run, names=names, refine=args.refine,
-                         max_runs=args.max_runs, log=say)
+                         max_runs=args.max_runs, log=say, window=args.window,
+                         ensemble=args.ensemble)
 models = rep.pop("_models")
 # -
 

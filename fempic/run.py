@@ -185,6 +185,8 @@ def summarise(sim: Simulation, observer: Observer, wall_time):
         t_qs, report = obs.detect_quasi_steady(tw, mw, win, rel_tol=0.1)
         t0 = t_qs if t_qs is not None else max(0.0, t_end - case.time.sample_window)
         t0 = max(t0, t_end - case.time.sample_window) if t_qs is not None else t0
+        if case.time.sample_from == "window":
+            t0 = max(0.0, t_end - case.time.sample_window)
         flux = sim.discharge.meter.summary(t0, t_end) if t_end > t0 else {"mass_flux": float("nan")}
         rows = observer.profiles.result(t_min=t0)
         ob = case.obstacle

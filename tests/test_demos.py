@@ -121,10 +121,12 @@ def test_cylinder_demo_on_two_ranks(tmp_path):
 
 
 def test_diagnose_demo(tmp_path):
-    """The diagnosis demo end to end on a tiny case with two candidates (the physics of the
-    diagnosis is tested in test_diagnosis.py): its data file, outputs and report agree."""
+    """The diagnosis demo end to end on a tiny case with two candidates and one run per model
+    evaluation (the physics of the diagnosis, its averaging too, is tested in
+    test_diagnosis.py): its data file, outputs and report agree."""
     out = tmp_path / "dg"
-    text = _demo("diagnose", *TINY, "--candidates", "p_s,piv_scale", "--out", out)
+    text = _demo("diagnose", *TINY, "--candidates", "p_s,piv_scale", "--window", "1",
+                 "--ensemble", "1", "--out", out)
     rep = json.loads((out / "diagnosis.json").read_text())
     for f in ("hidden.csv", "diagnosis.md", "diagnosis.png", "candidates.png"):
         assert (out / f).is_file(), f

@@ -646,6 +646,10 @@ def test_a_longer_window_is_tried_on_the_base_pair_and_kept_only_if_it_averages(
     print("\n", {k: nz[k] for k in ("s_sim_case_window", "window_tried", "window_factor",
                                       "s_sim_one_run")})
     assert tried["factor"] == 2
+    # how the base and its re-seed averaged: each over at most the window it was given
+    win = nz["windows"]
+    assert win["runs"] == 2 and 0 <= win["quasi_steady"] <= 2
+    assert 0 < win["shortest"] <= win["longest"] <= nz["sample_window"] + 1e-9
     t1, t2 = case.time.end, case.time.end + case.time.sample_window
     assert tried["pays"] == (t2 * tried["s_sim"] ** 2 < t1 * nz["s_sim_case_window"] ** 2)
     ext = json.loads((out / "runs" / "base.w2" / "summary.json").read_text())
@@ -658,20 +662,20 @@ def test_a_longer_window_is_tried_on_the_base_pair_and_kept_only_if_it_averages(
         assert probe and (probe[0] / "study_run.json").is_file()
     else:
         assert nz["window_factor"] == 1 and nz["s_sim_one_run"] == nz["s_sim_case_window"]
-        assert "was not lengthened" in diagnosis.report_md(rep, "case.toml")
+        assert "the case's window was kept" in diagnosis.report_md(rep, "case.toml")
 
 # ------------------------------------------------------------ data that no MP-PIC model made
 # The DEM of tests/data/dem_plate (LIGGGHTS, 2 mm beads round a plate, the real 32 mm slot,
 # G = 208.4 kg/(m^2 s)), and the paper's model as given on its channel: no front/back wall
-# friction (walls.mu_w = 0), a parcel per 4 beads, 1 ms steps, 0.4 s (~20 s a run).
+# friction (walls.mu_w = 0), a parcel per 4 beads, 1 ms steps, 0.3 s (~15 s a run).
 
 DEM_DATA = Path(__file__).parent / "data" / "dem_plate" / "dem_plate.csv"
 DEM_CHEAP = ["walls.mu_w=0.0", "time.dt=1e-3", "particles.per_parcel=4.0",
-             "projection.length=0.008", "time.end=0.4", "time.sample_window=0.2"]
+             "projection.length=0.008", "time.end=0.3", "time.sample_window=0.15"]
 
 
 def test_a_several_fold_flux_error_on_dem_data_is_not_put_on_the_camera(tmp_path):
-    """The paper's model on the DEM's channel discharges several times too fast (m_dot ~1500
+    """The paper's model on the DEM's channel discharges several times too fast (m_dot ~1400
     against the DEM's 208.4: more than 5x).  A camera effect can scale, shift or smooth the
     profiles, but the flux is weighed, not seen: the diagnosis must name a cause, and a
     solver one (a parameter or physics), not a measurement effect, however well one fits the

@@ -103,6 +103,20 @@ def test_a_study_run_goes_on_from_the_checkpoint_of_a_shorter_one(tmp_path):
     assert not extends(short, part, 1)          # the checkpoint is past the short run's end
 
 
+def test_the_window_rule_sets_where_the_averaging_starts(tmp_path):
+    """time.sample_from = "window" averages over the last sample_window whatever the detected
+    quasi-steady time; the default (from the detected time) starts no earlier than that."""
+    from fempic.run import run_case
+    over = ["mesh.size=0.004", "time.end=0.06", "time.sample_window=0.03"]
+    s = {rule: run_case(load_case(SMALL, [*over, f"time.sample_from={rule}"]),
+                        tmp_path / rule, progress=False, write_fields=False,
+                        write_plots=False)
+         for rule in ("quasi_steady", "window")}
+    assert s["window"]["sampling_window"] == pytest.approx([0.03, 0.06], abs=1e-9)
+    assert s["quasi_steady"]["sampling_window"][0] >= 0.03 - 1e-9
+    assert s["window"]["mass_flux"] > 0
+
+
 def test_restart_on_two_ranks(tmp_path):
     mpirun = shutil.which("mpirun")
     if mpirun is None:

@@ -100,6 +100,11 @@ class Time:
     end: float = _positive(6.0, "s", "simulated time")
     sample_window: float = _positive(1.0, "s", "final window averaged for the observables "
                                                "(the whole run when longer than end)")
+    sample_from: str = _spec("quasi_steady", kind="str", choices=("quasi_steady", "window"),
+                             doc="where the averaging starts: quasi_steady (at the detected "
+                                 "quasi-steady time, at most sample_window before the end), "
+                                 "window (always sample_window before the end: every run of "
+                                 "a study then averages over the same time)")
 
 
 @dataclass(frozen=True)

@@ -244,7 +244,11 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     out = Path(out)
     runs_dir = Path(runs_dir) if runs_dir is not None else out / "runs"
     pts = Points(measured, hold_out, min_gap=2 * correlation_length(case))
-    case = apply_overrides(case, {"observe.lines_y": sorted({round(y, 9) for y in pts.ys})})
+    # the camera on the data's lines; every run averaged over the same time, its last
+    # sample_window (a run that detects its quasi-steady flux late would average less: runs
+    # averaged over different windows are not alike)
+    case = apply_overrides(case, {"observe.lines_y": sorted({round(y, 9) for y in pts.ys}),
+                                  "time.sample_from": "window"})
     camera = dict(camera or {})
     cands = {n: q for n, q in solver_candidates(case, names).items() if n not in exclude}
     na = [n for n in (names or ()) if EFFECTS[n].kind != "measurement" and n not in cands
@@ -368,6 +372,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
                    for _, dd in runs.member_jobs(c, d, members)] for c, d in jobs[:2]]
         s_single = s_sim_pooled(groups, pts)
         s_sim = s_single / math.sqrt(members)
+    windows = _windows([dd for c, d in jobs[:2] for _, dd in runs.member_jobs(c, d, members)])
     s_sim_m = abs(base.m_dot - reseed.m_dot) / math.sqrt(2) / (pts.m_dot or 1.0)
     m_err = sums[0].get("m_dot_err")
     s_level = (m_err / base.m_dot if m_err is not None and np.isfinite(m_err) and base.m_dot > 0
@@ -530,7 +535,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         noise=dict(s_sim=s_sim, s_sim_m_dot=s_sim_m, s_level=s_level, discretisation=disc,
                    s_sim_one_run=s_single, s_sim_ensemble_pair=s_pair, data_error=s_data,
                    members=members, window_factor=w, sample_window=case.time.sample_window,
-                   s_sim_case_window=s_case, window_tried=tried,
+                   s_sim_case_window=s_case, window_tried=tried, windows=windows,
                    s_sim_below_data=bool(s_data is None or s_sim <= s_data),
                    s_sim_short_by=(None if s_data is None or s_sim <= s_data
                                    else s_sim / s_data),
@@ -691,6 +696,21 @@ def _gain(base, after, pts):
     return gain
 
 
+def _windows(dirs):
+    """How the runs in dirs (the base's and its re-seed's, every member) averaged: their
+    number, how many reached a quasi-steady flux, and the shortest and longest sampling
+    window (s).  A run averages from its detected quasi-steady time, at most the last
+    time.sample_window, and over that window when it never reached one (fempic.run)."""
+    import json
+    spans, steady = [], 0
+    for d in dirs:
+        s = json.loads((Path(d) / "summary.json").read_text())
+        t0, t1 = s["sampling_window"]
+        spans.append(t1 - t0)
+        steady += bool((s.get("quasi_steady") or {}).get("reached"))
+    return dict(runs=len(spans), quasi_steady=steady, shortest=min(spans), longest=max(spans))
+
+
 def _profiles(run_dir, members):
     """The profiles of the seed ensemble of `members` runs of run_dir (the run itself for one:
     fempic.study.runner.ensemble_dir)."""
@@ -798,18 +818,26 @@ def _noise_md(noise):
                  f"{s0:.3g} over the case's window, {s1:.3g} over this one)")
     elif K > 1:
         each += f" (one run: {s1:.3g})"
-    tried = noise.get("window_tried")
+    tried, after = noise.get("window_tried"), ""
     if tried and not tried["pays"]:
-        each += (f"; a {tried['factor']}x longer window was tried on the base and its "
-                 f"re-seed and gave s_sim {tried['s_sim']:.3g} against {s0:.3g}: the noise "
-                 "lasts longer than the run, so the window was not lengthened")
+        after += (f" A {tried['factor']}x longer window, tried on the base and its re-seed, "
+                  f"gave one run's s_sim {tried['s_sim']:.3g} against {s0:.3g} over the "
+                  "case's: it did not average the noise, so the case's window was kept.")
+    win = noise.get("windows")
+    if win and win["shortest"] < 0.9 * win["longest"]:
+        after += (f" The {win['runs']} runs of the base and its re-seed averaged over "
+                  f"{win['shortest']:.3g}-{win['longest']:.3g} s: they are not alike.")
+    if win and win["quasi_steady"] < win["runs"]:
+        after += (f" {win['runs'] - win['quasi_steady']} of the {win['runs']} runs of the base "
+                  "and its re-seed never reached a quasi-steady flux: their averages hold "
+                  "the transient, and a longer time.end is the remedy.")
     if sd is None:
         return (f"Each model evaluation is {each}, s_sim {s:.3g}; the data give no vy_err, so "
-                "the simulation's noise is not compared with theirs.")
+                "the simulation's noise is not compared with theirs." + after)
     verdict = ("below the data's own error" if s <= sd else
                f"above the data's own error, by {s / sd:.2g}x: {math.ceil((s1 / sd) ** 2)} "
                "members would bring it below; the fit's errors include it")
-    return f"Each model evaluation is {each}: s_sim {s:.3g}, {verdict} ({sd:.3g})."
+    return f"Each model evaluation is {each}: s_sim {s:.3g}, {verdict} ({sd:.3g})." + after
 
 
 def report_md(rep, case_path):
