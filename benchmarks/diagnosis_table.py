@@ -5,9 +5,9 @@ Data: `demos/cases/cylinder_small.toml` at 0.1 s (last 0.05 s averaged, 4 mm cel
 seed 7 (the diagnosis' own runs use the case's seed 1), each run sampled like the camera with
 2 % relative noise (noise seed 5; the two-effect rows: the mu_w = 0.3 run seen through a
 camera offset by 2 mm, and the p_s = 10 run through piv_scale = 0.9, noise seed 6).
-Diagnosis: every candidate that applies, `--refine 2 --max-runs 2`, one runs directory shared
-by all rows; the two-effect rows with `--max-causes 3` and the candidates of the test.  About
-15 min on 2 cores.
+Diagnosis: every candidate that applies, `--refine 2 --max-runs 2 --ensemble 1`, one runs
+directory shared by all rows; the two-effect rows with `--max-causes 3` and the candidates of
+the test.  About 15 min on 2 cores.
 
     python benchmarks/diagnosis_table.py [--out DIR] [--rows NAME,...]
 
@@ -62,7 +62,8 @@ def main(argv=None):
         two = n in TWO
         rep = diagnosis.diagnose_causes(case, data[n], args.out / n, max_causes=3 if two else 1,
                                         names=TWO_NAMES if two else None, refine=2,
-                                        max_runs=2, runs_dir=args.out / "runs", log=print)
+                                        max_runs=2, runs_dir=args.out / "runs", log=print,
+                                        ensemble=1)
         rep.pop("_models")
         g = rep["gain_all"]
         named = "; ".join(f"{c['name']} {c['value']:.4g} +- {c['stderr']:.2g}"

@@ -287,9 +287,11 @@ def hidden(tmp_path_factory):
 
 
 def _diagnose(hidden, name):
+    """One run per model evaluation (`--ensemble 1`): the ensemble has its own test below;
+    with 2 % data one run's noise is at most 1.6x the data's here, and the metric counts it."""
     case, data, out = hidden
     return diagnosis.diagnose(case, data[name], out / name, refine=2, max_runs=2,
-                              runs_dir=out / "runs", log=lambda s: None)
+                              runs_dir=out / "runs", log=lambda s: None, ensemble=1)
 
 
 def test_no_hidden_effect_gives_no_cause(hidden):
@@ -377,7 +379,8 @@ def test_two_hidden_effects_are_named_one_after_the_other(hidden):
              "piv_window"]
     rep = diagnosis.diagnose_causes(case, data["side_wall_friction=0.3+piv_offset=0.002"],
                                     out / "two", max_causes=3, names=names, refine=2,
-                                    max_runs=2, runs_dir=out / "runs", log=lambda s: None)
+                                    max_runs=2, runs_dir=out / "runs", log=lambda s: None,
+                                    ensemble=1)
     named = {c["name"]: c for c in rep["causes"]}
     print("\n", [(c["name"], c["value"], c["stderr"], c["gain"]) for c in rep["causes"]],
           rep["gain_all"])
