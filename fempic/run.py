@@ -45,7 +45,8 @@ OUTPUT_NAMES = ("case.toml", "summary.json", "profiles.csv", "m_dot.csv", "field
                 CHECKPOINT, f"{CHECKPOINT}.tmp", f"{CHECKPOINT}.old")
 
 #: case keys a restart may change (the rest must be the checkpoint's)
-RESTART_KEYS = ("time.end", "time.sample_window", "output.every", "output.checkpoint_every")
+RESTART_KEYS = ("time.end", "time.sample_window", "time.sample_from", "output.every",
+                "output.checkpoint_every")
 
 
 def _progress(total, initial, comm, enabled):
@@ -298,12 +299,12 @@ def _restart_case(case: Case, meta: Mapping, run_dir, mesh: Mapping | None = Non
 
 
 #: the keys in which a run may differ from a checkpoint it continues by itself (`extends`)
-EXTEND_KEYS = ("time.end", "time.sample_window")
+EXTEND_KEYS = ("time.end", "time.sample_window", "time.sample_from")
 
 
 def extends(case: Case, run_dir, ranks: int) -> bool:
     """Whether the checkpoint in run_dir was written by a run of `case` but for EXTEND_KEYS (a
-    shorter time.end, another sample window), on `ranks` ranks, at t <= case.time.end: then
+    shorter time.end, another sample window or rule), on `ranks` ranks, at t <= case.time.end: then
     run_case(case, restart=run_dir) makes the run without its first part again.  The
     observers keep every camera frame from t = 0, so the profiles and m_dot over any window
     are an uninterrupted run's (to the solvers' tolerance: the checkpoint renewed GAMG's
