@@ -195,7 +195,6 @@ def test_points_hold_out_and_its_errors():
         fit.Points(_points(-0.2 * np.ones(20), 0.002), hold_out=[0.07])
 
 
-
 def test_held_out_lines_are_two_filter_lengths_from_the_fit():
     """The hold-out rule on the shipped cases' lines: cylinder_small's 45, 50, 55 and 85 mm
     with a 4 mm filter (min gap 8 mm) hold out 85 mm alone (50 mm lies 5 mm from two fit
@@ -335,9 +334,9 @@ def test_missing_physics_is_found_and_fitted(hidden):
 def test_a_hidden_granular_rheology_is_named_and_its_mu_s_recovered(hidden):
     """The dense granular rheology mu(I) hidden with mu_s = 0.3 (mu_2, I_0 the glass beads';
     the case has no frictional stress: missing physics; the flux halves): the diagnosis names
-    granular_rheology, not the Coulomb bed that has the same pressure-proportional yield
-    (frictional_stress, the rate-independent limit, fits it too: the chi^2 between them is
-    the rate dependence), and fits mu_s to within 10 % (the relative bound of the other
+    granular_rheology (the candidate it can be confused with is the Coulomb bed,
+    frictional_stress, the same pressure-proportional yield without the rate dependence:
+    docs/diagnosis.md), and fits mu_s to within 10 % (the relative bound of the other
     physics effect, for the same reason: at half the flux the run-to-run noise at the fit is
     larger than the base's); Delta on the held-out line falls from ~80 % to below 10 % (the
     data's noise, 2 %, plus the runs' at mu_s 0.3)."""
@@ -623,7 +622,6 @@ def test_a_noisy_model_is_averaged_over_a_seed_ensemble(hidden, tmp_path):
     assert rep["cause"] == "p_s"
     assert (out / "runs" / "base.x2" / "profiles.csv").is_file()
     assert "seed ensemble of 2 runs" in diagnosis.report_md(rep, "case.toml")
-
 
 
 def test_a_longer_window_is_tried_on_the_base_pair_and_kept_only_if_it_averages(hidden,
