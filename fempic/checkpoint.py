@@ -24,8 +24,8 @@ import numpy as np
 
 from fempic.errors import CaseError
 
-__all__ = ["write_checkpoint", "read_checkpoint", "mesh_fingerprint", "mesh_record",
-           "file_sha256", "CHECKPOINT"]
+__all__ = ["write_checkpoint", "read_checkpoint", "read_meta", "mesh_fingerprint",
+           "mesh_record", "file_sha256", "CHECKPOINT"]
 
 CHECKPOINT = "checkpoint"
 
@@ -94,17 +94,22 @@ def write_checkpoint(run_dir, state: dict, meta: dict, comm) -> Path:
     return final
 
 
+def read_meta(run_dir) -> dict:
+    """The meta (checkpoint.json) of ``run_dir``'s checkpoint; CaseError when there is none."""
+    meta_file = Path(run_dir) / CHECKPOINT / "checkpoint.json"
+    if not meta_file.is_file():
+        raise CaseError(f"--restart {run_dir}: no checkpoint there ({meta_file} is missing; a "
+                        "run writes one with output.checkpoint_every > 0, at its end and on "
+                        "SIGTERM/SIGINT)")
+    return json.loads(meta_file.read_text())
+
+
 def read_checkpoint(run_dir, comm, fingerprint, mesh=None) -> tuple[dict, dict]:
     """(this rank's state, the checkpoint's meta) of ``run_dir``'s checkpoint; CaseError when
     there is none, or when it was written on another number of ranks or another mesh (another
     mesh file: ``mesh``, the run's :func:`mesh_record`, and the checkpoint's differ in sha256)."""
     path = Path(run_dir) / CHECKPOINT
-    meta_file = path / "checkpoint.json"
-    if not meta_file.is_file():
-        raise CaseError(f"--restart {run_dir}: no checkpoint there ({meta_file} is missing; a "
-                        "run writes one with output.checkpoint_every > 0, at its end and on "
-                        "SIGTERM/SIGINT)")
-    meta = json.loads(meta_file.read_text())
+    meta = read_meta(run_dir)
     if meta["ranks"] != comm.size:
         raise CaseError(f"--restart {run_dir}: the checkpoint was written on {meta['ranks']} "
                         f"rank(s); run it on {meta['ranks']} (mpirun -n {meta['ranks']}), not "

@@ -16,7 +16,6 @@ cloud, one time series), PNG plots (profiles, field with zones, eps_p, m_dot(t))
 from __future__ import annotations
 
 import datetime
-import json
 import shutil
 import signal
 import sys
@@ -29,7 +28,7 @@ from mpi4py import MPI
 
 from fempic.case import Case, CaseError, case_to_dict, case_to_toml
 from fempic.checkpoint import (CHECKPOINT, mesh_fingerprint, mesh_record, read_checkpoint,
-                               write_checkpoint)
+                               read_meta, write_checkpoint)
 from fempic.errors import RunInterrupted, SolverError
 from fempic.observe import observables as obs
 from fempic.observe.output import FieldWriter, ParcelSeriesWriter, write_json
@@ -184,10 +183,10 @@ def summarise(sim: Simulation, observer: Observer, wall_time):
         win = flux_window(case, t_end)
         tw, mw = sim.discharge.meter.series(win, 0.0, t_end)
         t_qs, report = obs.detect_quasi_steady(tw, mw, win, rel_tol=0.1)
-        t0 = t_qs if t_qs is not None else max(0.0, t_end - case.time.sample_window)
-        t0 = max(t0, t_end - case.time.sample_window) if t_qs is not None else t0
-        if case.time.sample_from == "window":
-            t0 = max(0.0, t_end - case.time.sample_window)
+        # the last sample_window, or from the quasi-steady time if that is later
+        t0 = max(0.0, t_end - case.time.sample_window)
+        if t_qs is not None and case.time.sample_from == "quasi_steady":
+            t0 = max(t_qs, t0)
         flux = sim.discharge.meter.summary(t0, t_end) if t_end > t0 else {"mass_flux": float("nan")}
         rows = observer.profiles.result(t_min=t0)
         ob = case.obstacle
@@ -310,9 +309,8 @@ def extends(case: Case, run_dir, ranks: int) -> bool:
     are an uninterrupted run's (to the solvers' tolerance: the checkpoint renewed GAMG's
     set-up); the field grid's blocks, sized from the sample window, are the checkpoint's up
     to its time."""
-    f = Path(run_dir) / CHECKPOINT / "checkpoint.json"
     try:
-        meta = json.loads(f.read_text())
+        meta = read_meta(run_dir)
         differ = _checkpoint_differences(case, meta)
     except (OSError, ValueError, KeyError, CaseError):
         return False

@@ -348,10 +348,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
             f"every model evaluation is a seed ensemble of {members} runs")
         sums = runs.run_ensembles(jobs, members, log=log, run=batch_run, tolerate=True,
                                   reuse=True)
-        for k in (0, 1):
-            if "failed" in sums[k]:
-                raise RunFailed(f"diagnose: the base case's ensemble ({jobs[k][1]}) failed: "
-                                f"{sums[k]['failed']}", jobs[k][1])
+        base_ok("ensemble", jobs, sums)
     run = runs.ensemble_runner(run, members)
     failed = {n: sums[2 + k]["failed"] for k, n in enumerate(cands) if "failed" in sums[2 + k]}
     for n in failed:
