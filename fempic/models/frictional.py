@@ -325,8 +325,15 @@ class PlasticALG2(_FrictionBase):
     until |dev D(u) - gamma| and the change of gamma over the iteration are both <= tol
     |dev D(u)| (L2 over the mesh; the primal and dual residuals of ADMM), or max_it.  Where
     the stress a region needs stays below tau_y, gamma = 0 exactly: it is rigid, without the
-    regularised model's creep.  r = max(rho_w) h^2 / dt (h the mean cell size) balances the
-    two operators; gamma and lambda are kept from step to step (a warm start).
+    regularised model's creep.  Two accelerations of ADMM (Boyd et al., Found. Trends Mach.
+    Learn. 3, 1, 2011, sec. 3.4): over-relaxation (``relaxation`` alpha: dev D(u) is replaced
+    by alpha dev D(u) + (1 - alpha) gamma_old in the shrinkage and the multiplier update;
+    Eckstein & Bertsekas 1992) and residual balancing of the penalty (``balance``: every 3
+    iterations r doubles when the primal residual exceeds ``balance`` times the dual one and
+    halves in the opposite case, and the u-step's matrix is refactorised).  The penalty starts
+    from r_0 = max(rho_w) h^2 / dt (h the mean cell size: the two operators of the u-step
+    balanced) times the factor of the last step; gamma, lambda and that factor are kept from
+    step to step (a warm start).
 
     Wall friction (``mu_wall`` given): the rough boundaries hold the beads by Coulomb's law
     instead of sticking: a bead slides along the wall where the tangential traction reaches
@@ -351,6 +358,13 @@ class PlasticALG2(_FrictionBase):
                     kind="int", lo=1),
         Coefficient("tol", 1e-3, "-", "relative L2 tolerance of |dev D(u) - gamma| and of the "
                     "change of gamma", lo=0.0, hi=1.0, lo_open=True, hi_open=True),
+        Coefficient("relaxation", 1.6, "-", "over-relaxation alpha of the iterations (C2): "
+                    "dev D(u) enters the shrinkage and the multiplier as alpha dev D(u) + "
+                    "(1 - alpha) gamma; 1 = plain ALG2", lo=0.0, hi=2.0, lo_open=True,
+                    hi_open=True),
+        Coefficient("balance", 2.0, "-", "residual balancing of the penalty r: every 3 "
+                    "iterations r doubles where the primal residual exceeds this times the "
+                    "dual one and halves in the opposite case; 0 = r fixed at r_0", lo=0.0),
         Coefficient("mu_wall", None, "-", "Coulomb friction coefficient of the beads on the "
                     "rough boundaries (frictional.no_slip): they slide where the wall traction "
                     "reaches mu_wall phi (eq. C3); omitted: they stick (u = 0)", lo=0.0,
@@ -358,12 +372,14 @@ class PlasticALG2(_FrictionBase):
 
     def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
                  mu_y=None, no_slip="obstacle", eps_min=0.0, max_it=30, tol=1e-3,
-                 mu_wall=None, diameter=None, rho_p=None):
+                 mu_wall=None, diameter=None, rho_p=None, relaxation=1.6, balance=2.0):
         super().__init__(proj, facet_tags, tags, interp, stress, petsc_options, mu_y,
                          no_slip, eps_min, diameter, rho_p)
         c = self.all_coefficients()
         self.max_it = c["max_it"].check("frictional.max_it", max_it)
         self.tol = c["tol"].check("frictional.tol", tol)
+        self.relaxation = c["relaxation"].check("frictional.relaxation", relaxation)
+        self.balance = c["balance"].check("frictional.balance", balance)
         self.mu_wall = None if mu_wall is None else c["mu_wall"].check("frictional.mu_wall",
                                                                        mu_wall)
         mesh, gd = self.mesh, self.gdim
@@ -391,6 +407,7 @@ class PlasticALG2(_FrictionBase):
         self._dgs = np.ascontiguousarray(compat.cell_dofs(S0)[:cgeo.n_cells, 0],
                                          dtype=np.int32)
         self._A_bary = cgeo.A
+        self._r_scale = np.ones(1)      # r / r_0, adapted by residual balancing, carried
         if self.mu_wall is not None:
             self.bcs = []
             self._wall_nodes()
@@ -444,7 +461,8 @@ class PlasticALG2(_FrictionBase):
                                 self._Mb, tau_w, rb, self._sb, self._mub)
 
     def _carried(self):
-        out = {**super()._carried(), "gamma": self.gamma.x.array, "lam": self.lam.x.array}
+        out = {**super()._carried(), "gamma": self.gamma.x.array, "lam": self.lam.x.array,
+               "r_scale": self._r_scale}
         if self.mu_wall is not None:
             out.update(sb=self._sb, mub=self._mub)
         return out
@@ -455,6 +473,7 @@ class PlasticALG2(_FrictionBase):
         super().reset()
         self.gamma.x.array[:] = 0.0
         self.lam.x.array[:] = 0.0
+        self._r_scale[:] = 1.0
         if self.mu_wall is not None:
             self._sb[:] = 0.0
             self._mub[:] = 0.0
@@ -467,7 +486,8 @@ class PlasticALG2(_FrictionBase):
         """u of (C1) from nodal rho_w, j_w and the frictional pressure p; returns (u, u_hat)."""
         rho_f, jw = self._inputs(rho_w, j_w, p)
         comm = self.mesh.comm
-        r = comm.allreduce(float(np.max(rho_f, initial=0.0)), op=MPI.MAX) * self.h ** 2 / dt
+        r0 = comm.allreduce(float(np.max(rho_f, initial=0.0)), op=MPI.MAX) * self.h ** 2 / dt
+        r = r0 * self._r_scale[0]
         self._r.value = r
         self._tau.interpolate(self._e_tau)
         tau = self._tau.x.array
@@ -502,7 +522,7 @@ class PlasticALG2(_FrictionBase):
             # makes the primal one vanish at once while u still carries the penalty's
             # viscosity r from the last iterate)
             sums[:3] = _shrink_cells(u, self._vdofs, self._dg, self._dgs, self._A_bary,
-                                     self._vol, tau, gamma, lam, r, n_own)
+                                     self._vol, tau, gamma, lam, r, n_own, self.relaxation)
             sums[3:] = self._wall_step(rb, tau_w) if wall else 0.0
             comm.Allreduce(sums, total)
             D2, res2, change2, w_res, w_ut = total
@@ -512,6 +532,17 @@ class PlasticALG2(_FrictionBase):
                 done = done and w_res <= self.tol ** 2 * max(w_ut, 1e-300)
             if done:
                 break
+            if self.balance > 0.0 and it % BALANCE_EVERY == 0 and it < self.max_it:
+                # residual balancing: the penalty follows the larger residual
+                f = (2.0 if res2 > self.balance ** 2 * change2 else
+                     0.5 if change2 > self.balance ** 2 * res2 else 1.0)
+                scale = min(max(self._r_scale[0] * f, R_SCALE_RANGE[0]), R_SCALE_RANGE[1])
+                if scale != self._r_scale[0]:
+                    self._r_scale[0] = scale
+                    r = r0 * scale
+                    self._r.value = r
+                    rb = r / self.h
+                    self._operator(self._a, rho_f, dt)
         self.iterations = it
         self.converged = bool(done)
         self.residual = math.sqrt(max(res2, change2) / max(D2, 1e-300))
@@ -528,15 +559,21 @@ class CoulombPlastic(PlasticALG2):
 
     def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
                  angle_deg=25.0, no_slip="obstacle", eps_min=0.0, max_it=30, tol=1e-3,
-                 mu_wall=None, diameter=None, rho_p=None):
+                 mu_wall=None, diameter=None, rho_p=None, relaxation=1.6, balance=2.0):
         super().__init__(proj, facet_tags, tags, interp, stress, petsc_options,
                          _sin_angle(angle_deg), no_slip, eps_min, max_it, tol, mu_wall,
-                         diameter, rho_p)
+                         diameter, rho_p, relaxation, balance)
 
 
 # ----------------------------------------------------------------------------------------------
 # Kernels of the augmented-Lagrangian iterations (CoulombPlastic.solve), one pass over the cells
 # ----------------------------------------------------------------------------------------------
+
+#: residual balancing looks at the residuals every BALANCE_EVERY iterations (each change of r
+#: refactorises the u-step's matrix), and keeps r / r_0 within R_SCALE_RANGE
+BALANCE_EVERY = 3
+R_SCALE_RANGE = (1e-3, 1e3)
+
 
 @njit(cache=True)
 def dev_strain(u, vdofs, A, c, G, D):
@@ -560,7 +597,7 @@ def dev_strain(u, vdofs, A, c, G, D):
 
 
 @njit(cache=True)
-def _shrink_cells(u, vdofs, dg, dgs, A, vol, tau, gamma, lam, r, n_own):
+def _shrink_cells(u, vdofs, dg, dgs, A, vol, tau, gamma, lam, r, n_own, alpha):
     """Per owned cell c (P1 velocity u: grad u = sum_k u_k (x) grad l_k, constant in c):
     D = dev sym grad u; xi = D + lambda / r; gamma = max(0, 1 - tau_y / (r |xi|)) xi;
     lambda += r (D - gamma), |A| = sqrt(2 A:A).  Returns the integrals of |D|^2, |D - gamma|^2
@@ -575,18 +612,20 @@ def _shrink_cells(u, vdofs, dg, dgs, A, vol, tau, gamma, lam, r, n_own):
         xi2 = 0.0
         for i in range(gd):
             for j in range(gd):
-                x = D[i, j] + lam[q, i, j] / r
+                Dh = alpha * D[i, j] + (1.0 - alpha) * gamma[q, i, j]
+                x = Dh + lam[q, i, j] / r
                 xi2 += x * x
         mag = np.sqrt(2.0 * xi2)
         shrink = max(0.0, 1.0 - tau[dgs[c]] / max(r * mag, 1e-300))
         d2 = res2 = ch2 = 0.0
         for i in range(gd):
             for j in range(gd):
-                g = shrink * (D[i, j] + lam[q, i, j] / r)
+                Dh = alpha * D[i, j] + (1.0 - alpha) * gamma[q, i, j]
+                g = shrink * (Dh + lam[q, i, j] / r)
                 res = D[i, j] - g
                 ch = g - gamma[q, i, j]
                 gamma[q, i, j] = g
-                lam[q, i, j] += r * res
+                lam[q, i, j] += r * (Dh - g)
                 d2 += D[i, j] * D[i, j]
                 res2 += res * res
                 ch2 += ch * ch
