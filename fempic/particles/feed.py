@@ -2,12 +2,17 @@
 
 The rig's silo sits on the channel and keeps it full.  fempic's feed section is the band
 y in [height, height + feed_height] of the channel's width.  Each step the band is divided into
-lateral columns (of about one element width); in every column the particle volume present is
-compared with the volume a bed at `eps_feed` would hold, and the missing volume is laid on top
-of the column as new parcels (a layer at `eps_feed`, as the silo's material descends), moving
-with the column's mean parcel velocity.  So the feed supplies exactly what leaves below; the
-discharge is set by the outlet, not by the feed.  The silo only replaces what has left: the
-parcels fed never outnumber the parcels discharged (a compacting bed is not topped up).
+lateral columns (of about one element width); the particle volume present in the band is
+compared with the volume a bed at `eps_feed` would hold, and the band's missing volume is laid
+on top of the columns that lack material, in proportion to their lack, as new parcels (a layer
+at `eps_feed`, as the silo's material descends), moving with the column's mean parcel
+velocity.  So the feed supplies what leaves below; the discharge is set by the outlet, not by
+the feed.  The silo only replaces what has left: the parcels fed never outnumber the parcels
+discharged (a compacting bed is not topped up).  And it never pushes: a band that holds
+`eps_feed` on average is not fed, however its columns' counts scatter (topping up each
+column's own deficit would rectify that scatter and feed a full band, and the packing would
+then press the bed down from the inlet: on the DEM channel, a parcel per bead with
+front/back-wall friction, at 50-100 kPa, 30 times the bed's weight; tests/test_feed.py).
 
 Every injected parcel is reported back (count and mass) for the mass balance.
 """
@@ -102,6 +107,13 @@ class SiloFeed:
         budget: at most this many parcels in all (the silo replaces what was discharged; it
         does not push material into a bed that only compacts)."""
         missing, vmean = self.deficit(x, v, vol, comm)
+        # the band's deficit as a whole: the columns' counts scatter by their Poisson noise
+        # (a parcel per bead: +-9 % in a column of ~130), and topping up each column's own
+        # deficit would rectify that noise, feeding a band that is full on average; the
+        # band's deficit goes to the columns that lack material, in proportion to their lack
+        short = np.maximum(missing, 0.0)
+        total, lack = float(missing.sum()), float(short.sum())
+        missing = short * (max(total, 0.0) / lack) if lack > 0.0 else np.zeros_like(missing)
         want = np.maximum(missing + self._carry, 0.0)
         n = np.floor(want).astype(np.int64)
         if budget is not None and n.sum() > budget:
