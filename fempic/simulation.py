@@ -37,10 +37,13 @@ One step, dt, in the order the data flows (paper eqs 1-9):
    sin(phi_f); mu(I): mu_s, plus its rate-dependent viscosity), implicit vector solves on P1
    for the mass-averaged particle velocity (regularised: one; the others:
    augmented-Lagrangian iterations); its FLIP increment
-   dv acts on the packed velocity here and the parcels move by dt dv.  After the packing, not
-   before the move: the packing's correction is a potential flow, isotropic and frictionless,
-   so applied after the friction it would undo the rigidity of a region below yield
-   (docs/models.md, "Where in the step");
+   dv acts on the packed velocity here.  After the packing, not before the move: the
+   packing's correction is a potential flow, isotropic and frictionless, so applied after the
+   friction it would undo the rigidity of a region below yield (docs/models.md, "Where in the
+   step").  With ``frictional.balance_it`` > 1 the two are iterated to one balance
+   (fempic.models.balance: the packing sees the friction's volume change, the friction
+   yields at the resulting phi); either way the parcels move once, by dt times the sum of
+   both corrections;
 7. **parcels -> mesh**: eps_p, so eps_g = 1 - eps_p, and the particle volume flux eps_p v_p,
    whose divergence is d(eps_g)/dt in the gas continuity equation;
 8. **gas step** (fempic.gas), without convection: in the dense regime the gas inertia
@@ -63,6 +66,7 @@ from fempic.fem.interpolation import Interpolator
 from fempic.fem.locate import CellGeometry, Locator
 from fempic.gas import GasSolver
 from fempic.health import SolverHealth
+from fempic.models.balance import JointBalance
 from fempic.particles.feed import SiloFeed
 from fempic.particles.fill import Lattice
 from fempic.particles.migration import migrate
@@ -164,6 +168,9 @@ class Simulation:
             case.frictional, proj=self.proj, facet_tags=self.domain.facet_tags, tags=TAGS,
             interp=self.interp, stress=self.stress, petsc_options=solver.frictional,
             diameter=case.particles.diameter, rho_p=case.particles.density)
+        self.balance = (JointBalance(self.packing, self.frictional, self.proj, self.interp,
+                                     self.frictional.balance_it, self.frictional.balance_tol)
+                        if self.frictional.active else None)
         # The silo above the inlet is full: parcels pushed up meet material, so for the parcels
         # the inlet is a wall (the gas sees ambient pressure there); they leave only below.
         self.walls = family("walls").create(case.walls, wall_tags=bnd["particle_walls"],
@@ -188,7 +195,7 @@ class Simulation:
         self._lam = None      # (positions array, their barycentric coordinates)
         self.filtered = self.proj.length > 0
         self.stats = {"wall_hits": 0, "reverted": 0, "migrated": 0, "packing_iterations": 0,
-                      "frictional_iterations": 0, "feed_replaced": 0}
+                      "frictional_iterations": 0, "balance_iterations": 0, "feed_replaced": 0}
         self.health = SolverHealth()
         # this rank's migration traffic (benchmarks/scaling.py): parcels sent and received
         self.traffic = {"parcels_sent": 0, "parcels_received": 0}
@@ -453,7 +460,19 @@ class Simulation:
             eps_star = self.packing.sub_filter_target(eps_f, raw)
         else:
             eps_f = eps_star = self.deposit_eps()
-        self.phi = self.packing.solve(eps_star, dt, coef=self.packing.coefficient(eps_f, beta, dt))
+        coef = self.packing.coefficient(eps_f, beta, dt)
+        self.timing["coupling"] += _time.perf_counter() - tic
+        if self.frictional.active:
+            self._packing_and_friction(eps_star, coef, dt)
+        else:
+            self._packing(eps_star, coef, dt)
+        self._gas_step(beta, f_p)
+
+    def _packing(self, eps_star, coef, dt):
+        """The packing alone (the paper's model): phi, and each parcel's correction du."""
+        tic = _time.perf_counter()
+        p = self.parcels
+        self.phi = self.packing.solve(eps_star, dt, coef=coef)
         pk = self.packing
         self.stats["packing_iterations"] += pk.iterations
         self.health.record("packing", pk.converged, pk.iterations >= getattr(pk, "max_it", 1)
@@ -469,8 +488,10 @@ class Simulation:
         p.v = p.v + du
         self._move(dt * du)
         self.timing["parcels"] += _time.perf_counter() - tic
-        if self.frictional.active:
-            self._frictional_step(dt)
+
+    def _gas_step(self, beta, f_p):
+        """Steps 7-9 (beta, f_p: the drag's deposit of step 3): the parcels' deposit, the gas,
+        the time and the ledger."""
         tic = _time.perf_counter()
         self.gas.roll_eps_g()
         p = self.parcels
@@ -487,24 +508,29 @@ class Simulation:
         self.timing["gas"] += _time.perf_counter() - tic
         self.timing["gas_assemble"] += g.get("assemble", 0.0)
         self.timing["gas_solve"] += g.get("solve", 0.0)
-        self.t += dt
+        self.t += self.dt
         self.nstep += 1
         self.check_balance()
 
-    def _frictional_step(self, dt):
-        """The frictional stress on the packed velocity, with this step's phi; the parcels
-        move by dt times the velocity change (a parcel's velocity is the one it moved with)."""
+    def _packing_and_friction(self, eps_star, coef, dt):
+        """The packing and the frictional stress in one balance (fempic.models.balance); the
+        parcels get the velocity change of both and move by dt times it."""
         tic = _time.perf_counter()
-        p = self.parcels
+        p, bal = self.parcels, self.balance
         lam = self.barycentric()
         weights = p.mass() * (1.0 + p.extra["D"] * dt)     # the implicit drag's, as in step 3
-        v_new = self.frictional.apply(p.v, p, lam, weights, self.phi, dt)
-        fr = self.frictional
-        self.stats["frictional_iterations"] += fr.iterations
+        self.phi, dv = bal.solve(p, lam, weights, eps_star, coef, dt)
+        pk, fr = self.packing, self.frictional
+        self.stats["packing_iterations"] += bal.packing_iterations
+        self.stats["frictional_iterations"] += bal.frictional_iterations
+        self.stats["balance_iterations"] += bal.iterations
+        self.health.record("packing", pk.converged, pk.iterations >= getattr(pk, "max_it", 1)
+                           and not pk.converged, pk.residual)
         self.health.record("frictional", fr.converged, not fr.converged and
                            fr.iterations >= getattr(fr, "max_it", 1), fr.residual)
-        dv = v_new - p.v
-        p.v = v_new
+        if bal.max_it > 1:
+            self.health.record("balance", bal.converged, not bal.converged, bal.change)
+        p.v = p.v + dv
         self.timing["coupling"] += _time.perf_counter() - tic
         tic = _time.perf_counter()
         self._move(dt * dv)

@@ -39,7 +39,7 @@ def _overrides(extra=()):
 def test_case_keys_are_validated():
     case = load_case("demos/cases/cylinder_small.toml", ["frictional.model=schaeffer"])
     assert case.frictional.coeffs == {"angle_deg": 25.0, "gamma_0": 0.1, "no_slip": "obstacle",
-                                      "eps_min": 0.0}
+                                      "eps_min": 0.0, "balance_it": 1, "balance_tol": 0.01}
     with pytest.raises(CaseError, match="frictional.no_slip"):
         load_case("demos/cases/cylinder_small.toml",
                   ["frictional.model=schaeffer", "frictional.no_slip=sides"])

@@ -125,13 +125,22 @@ class _FrictionBase(Model):
         Coefficient("eps_min", 0.0, "-", "the bed has frictional strength only where the "
                     "packing's eps_p is at least this (OpenFOAM's alphaMinFriction, MFiX's "
                     "EPS_F_MIN): the yield pressure is tau_p where tau_p >= tau_p(eps_min), "
-                    "else 0; 0 = everywhere", lo=0.0, hi=1.0, hi_open=True))
+                    "else 0; 0 = everywhere", lo=0.0, hi=1.0, hi_open=True),
+        Coefficient("balance_it", 1, "-", "solves of the packing and of the frictional stress "
+                    "per step, iterated to one balance (fempic.models.balance); 1 = each "
+                    "once, the packing first", kind="int", lo=1),
+        Coefficient("balance_tol", 1e-2, "-", "the balance's iterations stop when phi changes "
+                    "by at most this times its largest value", lo=0.0, hi=1.0, lo_open=True,
+                    hi_open=True))
 
     def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
-                 mu_y=None, no_slip="obstacle", eps_min=0.0, diameter=None, rho_p=None):
+                 mu_y=None, no_slip="obstacle", eps_min=0.0, diameter=None, rho_p=None,
+                 balance_it=1, balance_tol=1e-2):
         c = _FrictionBase.all_coefficients()
         no_slip = c["no_slip"].check("frictional.no_slip", no_slip)
         eps_min = c["eps_min"].check("frictional.eps_min", eps_min)
+        self.balance_it = c["balance_it"].check("frictional.balance_it", balance_it)
+        self.balance_tol = c["balance_tol"].check("frictional.balance_tol", balance_tol)
         p_min = 0.0
         if eps_min > 0.0:
             if stress is None:
@@ -266,9 +275,10 @@ class SchaefferFriction(_FrictionBase):
 
     def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
                  angle_deg=25.0, no_slip="obstacle", eps_min=0.0, gamma_0=0.1,
-                 diameter=None, rho_p=None):
+                 diameter=None, rho_p=None, balance_it=1, balance_tol=1e-2):
         super().__init__(proj, facet_tags, tags, interp, stress, petsc_options,
-                         _sin_angle(angle_deg), no_slip, eps_min)
+                         _sin_angle(angle_deg), no_slip, eps_min, balance_it=balance_it,
+                         balance_tol=balance_tol)
         self.gamma_0 = self.all_coefficients()["gamma_0"].check("frictional.gamma_0", gamma_0)
         self.u_prev = fem.Function(self.V)             # lagged velocity for mu_f
         u, w = ufl.TrialFunction(self.V), ufl.TestFunction(self.V)
@@ -372,9 +382,10 @@ class PlasticALG2(_FrictionBase):
 
     def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
                  mu_y=None, no_slip="obstacle", eps_min=0.0, max_it=30, tol=1e-3,
-                 mu_wall=None, diameter=None, rho_p=None, relaxation=1.6, balance=2.0):
+                 mu_wall=None, diameter=None, rho_p=None, relaxation=1.6, balance=2.0,
+                 balance_it=1, balance_tol=1e-2):
         super().__init__(proj, facet_tags, tags, interp, stress, petsc_options, mu_y,
-                         no_slip, eps_min, diameter, rho_p)
+                         no_slip, eps_min, diameter, rho_p, balance_it, balance_tol)
         c = self.all_coefficients()
         self.max_it = c["max_it"].check("frictional.max_it", max_it)
         self.tol = c["tol"].check("frictional.tol", tol)
@@ -559,10 +570,11 @@ class CoulombPlastic(PlasticALG2):
 
     def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
                  angle_deg=25.0, no_slip="obstacle", eps_min=0.0, max_it=30, tol=1e-3,
-                 mu_wall=None, diameter=None, rho_p=None, relaxation=1.6, balance=2.0):
+                 mu_wall=None, diameter=None, rho_p=None, relaxation=1.6, balance=2.0,
+                 balance_it=1, balance_tol=1e-2):
         super().__init__(proj, facet_tags, tags, interp, stress, petsc_options,
                          _sin_angle(angle_deg), no_slip, eps_min, max_it, tol, mu_wall,
-                         diameter, rho_p, relaxation, balance)
+                         diameter, rho_p, relaxation, balance, balance_it, balance_tol)
 
 
 # ----------------------------------------------------------------------------------------------
