@@ -32,7 +32,9 @@ The diagnosis, step by step (``diagnose``):
 4. The `refine` best solver candidates are refined: the profile is modelled piecewise-linearly
    in q through all of the candidate's runs, chi^2 minimised on that model (grid, then
    scipy.optimize.minimize_scalar), the case run at the minimum, until the minimum lands
-   within 3 % of the range of a run already made (or `max_runs` runs).  A refined candidate's
+   within 3 % of the range of a run already made that runs on both sides bracket (or
+   `max_runs` runs); a minimum at the outermost run is the model's extrapolation of its last
+   interval, so the next run is half that interval further out.  A refined candidate's
    value, chi^2 and Delta are those of the model at its minimum (the least chi^2 of noisy
    runs would be biased low).  A candidate whose straight-line fit lands on the far side of
    the case value from its probe, where it would be a cause, first gets a mirrored probe run.
@@ -770,11 +772,23 @@ def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed, cam
     evals = list(res["evals"])
     dirs = dict(res.get("dirs", {}))
     n_runs = res["runs"]
+    tol = 0.03 * (hi_u - lo_u)
     for _ in range(max_runs):
         u, _c = model_minimum(evals, metric, lo_u, hi_u)
-        near = min(abs(u - ue) for ue, _ in evals)
-        if near < 0.03 * (hi_u - lo_u):
-            break
+        us = [ue for ue, _ in evals]
+        k = int(np.argmin([abs(u - ue) for ue in us]))
+        if abs(u - us[k]) < tol:
+            # the minimum at a run: done if runs bracket it; at the outermost run the model
+            # beyond is the last interval's extrapolation, so the run half that interval
+            # further out brackets it
+            if k == 0 and len(us) > 1 and us[0] - lo_u > tol:
+                u = max(lo_u, us[0] - 0.5 * (us[1] - us[0]))
+            elif k == len(us) - 1 and len(us) > 1 and hi_u - us[-1] > tol:
+                u = min(hi_u, us[-1] + 0.5 * (us[-1] - us[-2]))
+            else:
+                break
+            if min(abs(u - ue) for ue in us) < tol:
+                break
         q = e.from_u(u)
         try:
             c = apply_effects(case, {n: q})
