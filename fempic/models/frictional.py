@@ -338,12 +338,12 @@ class PlasticALG2(_FrictionBase):
     regularised model's creep.  Two accelerations of ADMM (Boyd et al., Found. Trends Mach.
     Learn. 3, 1, 2011, sec. 3.4): over-relaxation (``relaxation`` alpha: dev D(u) is replaced
     by alpha dev D(u) + (1 - alpha) gamma_old in the shrinkage and the multiplier update;
-    Eckstein & Bertsekas 1992) and residual balancing of the penalty (``balance``: every 3
-    iterations r doubles when the primal residual exceeds ``balance`` times the dual one and
-    halves in the opposite case, and the u-step's matrix is refactorised).  The penalty starts
-    from r_0 = max(rho_w) h^2 / dt (h the mean cell size: the two operators of the u-step
-    balanced) times the factor of the last step; gamma, lambda and that factor are kept from
-    step to step (a warm start).
+    Eckstein & Bertsekas 1992) and residual balancing of the penalty (``penalty_balance``:
+    every 3 iterations r doubles when the primal residual exceeds ``penalty_balance`` times
+    the dual one and halves in the opposite case, and the u-step's matrix is refactorised).
+    The penalty starts from r_0 = max(rho_w) h^2 / dt (h the mean cell size: the two
+    operators of the u-step balanced) times the factor of the last step; gamma, lambda and
+    that factor are kept from step to step (a warm start).
 
     Wall friction (``mu_wall`` given): the rough boundaries hold the beads by Coulomb's law
     instead of sticking: a bead slides along the wall where the tangential traction reaches
@@ -372,7 +372,7 @@ class PlasticALG2(_FrictionBase):
                     "dev D(u) enters the shrinkage and the multiplier as alpha dev D(u) + "
                     "(1 - alpha) gamma; 1 = plain ALG2", lo=0.0, hi=2.0, lo_open=True,
                     hi_open=True),
-        Coefficient("balance", 2.0, "-", "residual balancing of the penalty r: every 3 "
+        Coefficient("penalty_balance", 2.0, "-", "residual balancing of the penalty r: every 3 "
                     "iterations r doubles where the primal residual exceeds this times the "
                     "dual one and halves in the opposite case; 0 = r fixed at r_0", lo=0.0),
         Coefficient("mu_wall", None, "-", "Coulomb friction coefficient of the beads on the "
@@ -382,7 +382,7 @@ class PlasticALG2(_FrictionBase):
 
     def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
                  mu_y=None, no_slip="obstacle", eps_min=0.0, max_it=30, tol=1e-3,
-                 mu_wall=None, diameter=None, rho_p=None, relaxation=1.6, balance=2.0,
+                 mu_wall=None, diameter=None, rho_p=None, relaxation=1.6, penalty_balance=2.0,
                  balance_it=1, balance_tol=1e-2):
         super().__init__(proj, facet_tags, tags, interp, stress, petsc_options, mu_y,
                          no_slip, eps_min, diameter, rho_p, balance_it, balance_tol)
@@ -390,7 +390,8 @@ class PlasticALG2(_FrictionBase):
         self.max_it = c["max_it"].check("frictional.max_it", max_it)
         self.tol = c["tol"].check("frictional.tol", tol)
         self.relaxation = c["relaxation"].check("frictional.relaxation", relaxation)
-        self.balance = c["balance"].check("frictional.balance", balance)
+        self.penalty_balance = c["penalty_balance"].check("frictional.penalty_balance",
+                                                           penalty_balance)
         self.mu_wall = None if mu_wall is None else c["mu_wall"].check("frictional.mu_wall",
                                                                        mu_wall)
         mesh, gd = self.mesh, self.gdim
@@ -543,10 +544,10 @@ class PlasticALG2(_FrictionBase):
                 done = done and w_res <= self.tol ** 2 * max(w_ut, 1e-300)
             if done:
                 break
-            if self.balance > 0.0 and it % BALANCE_EVERY == 0 and it < self.max_it:
+            if self.penalty_balance > 0.0 and it % BALANCE_EVERY == 0 and it < self.max_it:
                 # residual balancing: the penalty follows the larger residual
-                f = (2.0 if res2 > self.balance ** 2 * change2 else
-                     0.5 if change2 > self.balance ** 2 * res2 else 1.0)
+                f = (2.0 if res2 > self.penalty_balance ** 2 * change2 else
+                     0.5 if change2 > self.penalty_balance ** 2 * res2 else 1.0)
                 scale = min(max(self._r_scale[0] * f, R_SCALE_RANGE[0]), R_SCALE_RANGE[1])
                 if scale != self._r_scale[0]:
                     self._r_scale[0] = scale
@@ -570,11 +571,11 @@ class CoulombPlastic(PlasticALG2):
 
     def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
                  angle_deg=25.0, no_slip="obstacle", eps_min=0.0, max_it=30, tol=1e-3,
-                 mu_wall=None, diameter=None, rho_p=None, relaxation=1.6, balance=2.0,
+                 mu_wall=None, diameter=None, rho_p=None, relaxation=1.6, penalty_balance=2.0,
                  balance_it=1, balance_tol=1e-2):
         super().__init__(proj, facet_tags, tags, interp, stress, petsc_options,
                          _sin_angle(angle_deg), no_slip, eps_min, max_it, tol, mu_wall,
-                         diameter, rho_p, relaxation, balance, balance_it, balance_tol)
+                         diameter, rho_p, relaxation, penalty_balance, balance_it, balance_tol)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -79,7 +79,7 @@ class MuIRheology(PlasticALG2):
     def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
                  mu_s=math.tan(math.radians(20.9)), mu_2=math.tan(math.radians(32.8)),
                  I_0=0.279, no_slip="obstacle", eps_min=0.0, max_it=30, tol=1e-3,
-                 mu_wall=None, diameter=None, rho_p=None, relaxation=1.6, balance=2.0,
+                 mu_wall=None, diameter=None, rho_p=None, relaxation=1.6, penalty_balance=2.0,
                  balance_it=1, balance_tol=1e-2):
         c = self.all_coefficients()
         mu_s = c["mu_s"].check("frictional.mu_s", mu_s)
@@ -91,7 +91,7 @@ class MuIRheology(PlasticALG2):
                 raise ValueError(f"frictional.model = mu_i needs {key} > 0 (got {val!r})")
         super().__init__(proj, facet_tags, tags, interp, stress, petsc_options, mu_s,
                          no_slip, eps_min, max_it, tol, mu_wall, diameter, rho_p, relaxation,
-                         balance, balance_it, balance_tol)
+                         penalty_balance, balance_it, balance_tol)
         self.mu_s, self.mu_2 = mu_s, mu_2
 
     @classmethod

@@ -32,7 +32,7 @@ The diagnosis, step by step (``diagnose``):
 4. The `refine` best solver candidates are refined: the profile is modelled piecewise-linearly
    in q through all of the candidate's runs, chi^2 minimised on that model (grid, then
    scipy.optimize.minimize_scalar), the case run at the minimum, until the minimum lands
-   within 3 % of the range of a run already made that runs on both sides bracket (or
+   within 3 % of the range of a run already made with runs on both sides of it (or
    `max_runs` runs); a minimum at the outermost run is the model's extrapolation of its last
    interval, so the next run is half that interval further out.  A refined candidate's
    value, chi^2 and Delta are those of the model at its minimum (the least chi^2 of noisy
