@@ -14,6 +14,7 @@ lower on the twin, and no other candidate may take its place there.
     python benchmarks/diagnosis_dem_pair.py [--out results/dem_pair] [--set K=V ...]
         [--candidates side_wall_friction,granular_rheology,p_s,piv_scale] [--refine 1]
         [--max-runs 2] [--ensemble 1] [--max-members 8] [--window 1] [--max-window 4]
+        [--max-causes 1]
 
 Prints, per data set, the cause, every candidate's fitted value +- stderr and chi^2, the
 held-out Delta before and after, the simulation's noise against the data's; then the pair's
@@ -49,6 +50,9 @@ def main(argv=None):
     ap.add_argument("--max-members", type=int, default=8)
     ap.add_argument("--window", default="1", help="auto or a factor F (default 1)")
     ap.add_argument("--max-window", type=int, default=4)
+    ap.add_argument("--max-causes", type=int, default=1,
+                    help="diagnose up to N causes one after the other (fempic diagnose "
+                         "--max-causes); the pair's verdict reads the first step")
     ap.add_argument("--sets", default="shipped,smooth_walls",
                     help="the data sets to diagnose (default both: the pair)")
     args = ap.parse_args(argv)
@@ -68,11 +72,12 @@ def main(argv=None):
         if not path.is_file():
             raise SystemExit(f"{name}: no {path} (the DEM data; FEMPIC_DEM_DATA points at "
                              "the shipped DEM's directory)")
-        rep = diagnosis.diagnose(case, read_measured(path).moved_y(-Ho), args.out / name,
-                                 names=names, refine=args.refine, max_runs=args.max_runs,
-                                 runs_dir=args.out / "runs", log=say, ensemble=ens,
-                                 max_members=args.max_members, window=win,
-                                 max_window=args.max_window)
+        rep = diagnosis.diagnose_causes(case, read_measured(path).moved_y(-Ho),
+                                        args.out / name, max_causes=args.max_causes,
+                                        names=names, refine=args.refine,
+                                        max_runs=args.max_runs, runs_dir=args.out / "runs",
+                                        log=say, ensemble=ens, max_members=args.max_members,
+                                        window=win, max_window=args.max_window)
         g = rep["gain"]
         cands = {c["name"]: dict(value=next(iter(c["fitted"].values()))["value"],
                                  stderr=next(iter(c["fitted"].values()))["stderr"],
@@ -83,13 +88,23 @@ def main(argv=None):
                          held_out_after=g.get("held_out_delta_after"),
                          m_dot_base=rep["base"]["mass_flux"], m_dot_measured=rep["data"][
                              "m_dot_measured"], noise=rep["noise"],
-                         failed_runs=rep["failed_runs"])
+                         failed_runs=rep["failed_runs"], causes=rep["causes"],
+                         stopped=rep["stopped"], gain_all=rep["gain_all"])
         say(f"\n{name}: cause {rep['cause']} {rep['fitted']}; held-out Delta "
             f"{g.get('held_out_delta_before', float('nan')):.3f} -> "
             f"{g.get('held_out_delta_after', float('nan')):.3f}; m_dot base "
             f"{rep['base']['mass_flux']:.1f} (data {rep['data']['m_dot_measured']})")
         for n, c in cands.items():
             say(f"  {n:20s} {c['value']:.4g} +- {c['stderr']:.2g}   chi^2 {c['chi2']:.1f}")
+        if args.max_causes > 1:
+            for c in rep["causes"]:
+                cg = c["gain"]
+                say(f"  cause {c['step']}: {c['name']} named at {c['value_named']:.4g}, "
+                    f"{c['value']:.4g} +- {c['stderr']:.2g} after the later steps; held-out "
+                    f"Delta {cg['held_out_delta_before']:.3f} -> {cg['held_out_delta_after']:.3f}")
+            ga = rep["gain_all"]
+            say(f"  all set ({rep['stopped']}): held-out Delta "
+                f"{ga['held_out_delta_before']:.3f} -> {ga['held_out_delta_after']:.3f}")
     verdict = None
     if len(out) == 2:
         a, b = (out[k]["candidates"].get("side_wall_friction")
