@@ -48,7 +48,7 @@ class JointBalance:
     """The packing and the frictional solve of one step, iterated to one balance (B1, B2).
 
     packing: the packing model; frictional: an active frictional model (its ``solve(rho_w,
-    j_w, p, dt)`` and ``_delta``, the vector P1 Function of u - u_hat); proj, interp: the
+    j_w, p, dt)`` and ``delta``, the vector P1 Function of u - u_hat); proj, interp: the
     projection and the interpolator of the step; max_it, tol: frictional.balance_it and
     frictional.balance_tol."""
 
@@ -61,7 +61,7 @@ class JointBalance:
         self._eps = fem.Function(Q)
         self._target = fem.Function(Q, name="eps_balance")
         q = ufl.TestFunction(Q)
-        self._flux_form = compat.form(self._eps * ufl.inner(frictional._delta, ufl.grad(q))
+        self._flux_form = compat.form(self._eps * ufl.inner(frictional.delta, ufl.grad(q))
                                       * ufl.dx)
         self.iterations = 0          # solves of each in the last step
         self.change = 0.0            # the last iterate's relative change of phi
@@ -112,8 +112,8 @@ class JointBalance:
             j_w = self.proj.deposit(weights[:, None] * (v0 + du), p, lam=lam)
             u, u_hat = fr.solve(rho_w, j_w, phi, dt)
             self.frictional_iterations += fr.iterations
-            fr._delta.x.array.reshape(-1, gd)[:] = u.x.array.reshape(-1, gd) - u_hat
-            compat.scatter_forward(fr._delta)
+            fr.delta.x.array.reshape(-1, gd)[:] = u.x.array.reshape(-1, gd) - u_hat
+            compat.scatter_forward(fr.delta)
             self.iterations = k
             if phi_old is not None:
                 self.change = self._gmax(phi.x.array - phi_old) / max(self._gmax(phi.x.array),
@@ -136,5 +136,5 @@ class JointBalance:
             r_old = r
             self._target.x.array[:] = eps_star.x.array + F
             target = self._target
-        dv = du + self.interp.value(fr._delta, p.cell, lam)
+        dv = du + self.interp.value(fr.delta, p.cell, lam)
         return phi, dv

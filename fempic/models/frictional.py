@@ -161,7 +161,7 @@ class _FrictionBase(Model):
         self.u = fem.Function(V)
         self.rhs = fem.Function(V)
         self._diag = fem.Function(V)
-        self._delta = fem.Function(V)
+        self.delta = fem.Function(V)             # u - u_hat of the last solve
         self._dx = ufl.Measure("dx", domain=mesh, metadata={"quadrature_degree": 2})
         fdim = mesh.topology.dim - 1
         facets = np.concatenate([facet_tags.find(tags[n]) for n in NO_SLIP_CHOICES[no_slip]]
@@ -243,10 +243,10 @@ class _FrictionBase(Model):
         rho_w = self.proj.deposit(weights, parcels, lam=lam)
         j_w = self.proj.deposit(weights[:, None] * v, parcels, lam=lam)
         u, u_hat = self.solve(rho_w, j_w, p, dt)
-        self._delta.x.array.reshape(-1, self.gdim)[:] = \
+        self.delta.x.array.reshape(-1, self.gdim)[:] = \
             u.x.array.reshape(-1, self.gdim) - u_hat
-        compat.scatter_forward(self._delta)
-        return v + self.interp.value(self._delta, parcels.cell, lam)
+        compat.scatter_forward(self.delta)
+        return v + self.interp.value(self.delta, parcels.cell, lam)
 
 
 ANGLE = Coefficient("angle_deg", 25.0, "degree", "angle of internal friction phi_f of the beads "
