@@ -473,10 +473,7 @@ class Simulation:
         tic = _time.perf_counter()
         p = self.parcels
         self.phi = self.packing.solve(eps_star, dt, coef=coef)
-        pk = self.packing
-        self.stats["packing_iterations"] += pk.iterations
-        self.health.record("packing", pk.converged, pk.iterations >= getattr(pk, "max_it", 1)
-                           and not pk.converged, pk.residual)
+        self._record_packing(self.packing.iterations)
         lam = self.barycentric()
         eps_here = self.interp.value(eps_star, p.cell, lam)
         grad_phi = self.interp.grad(self.phi, p.cell, lam)
@@ -488,6 +485,14 @@ class Simulation:
         p.v = p.v + du
         self._move(dt * du)
         self.timing["parcels"] += _time.perf_counter() - tic
+
+    def _record_packing(self, iterations):
+        """The packing's Newton iterations of this step into the stats, its last solve into
+        the solver health."""
+        pk = self.packing
+        self.stats["packing_iterations"] += iterations
+        self.health.record("packing", pk.converged, pk.iterations >= getattr(pk, "max_it", 1)
+                           and not pk.converged, pk.residual)
 
     def _gas_step(self, beta, f_p):
         """Steps 7-9 (beta, f_p: the drag's deposit of step 3): the parcels' deposit, the gas,
@@ -520,12 +525,10 @@ class Simulation:
         lam = self.barycentric()
         weights = p.mass() * (1.0 + p.extra["D"] * dt)     # the implicit drag's, as in step 3
         self.phi, dv = bal.solve(p, lam, weights, eps_star, coef, dt)
-        pk, fr = self.packing, self.frictional
-        self.stats["packing_iterations"] += bal.packing_iterations
+        fr = self.frictional
+        self._record_packing(bal.packing_iterations)
         self.stats["frictional_iterations"] += bal.frictional_iterations
         self.stats["balance_iterations"] += bal.iterations
-        self.health.record("packing", pk.converged, pk.iterations >= getattr(pk, "max_it", 1)
-                           and not pk.converged, pk.residual)
         self.health.record("frictional", fr.converged, not fr.converged and
                            fr.iterations >= getattr(fr, "max_it", 1), fr.residual)
         if bal.max_it > 1:

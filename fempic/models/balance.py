@@ -47,8 +47,8 @@ OMEGA_RANGE = (0.05, 1.5)
 class JointBalance:
     """The packing and the frictional solve of one step, iterated to one balance (B1, B2).
 
-    packing: the packing model; frictional: an active frictional model (its ``solve(rho_w,
-    j_w, p, dt)`` and ``delta``, the vector P1 Function of u - u_hat); proj, interp: the
+    packing: the packing model; frictional: an active frictional model (its ``correction(rho_w,
+    j_w, p, dt)`` and ``delta``, the vector P1 Function of u - u_hat it sets); proj, interp: the
     projection and the interpolator of the step; max_it, tol: frictional.balance_it and
     frictional.balance_tol."""
 
@@ -92,7 +92,6 @@ class JointBalance:
         balance, from the predicted state: the parcels' velocities v*, their weights w_p = m_p
         (1 + D_p dt), the predicted eps* (P1 Function) and the packing coefficient c."""
         pk, fr, p = self.packing, self.frictional, parcels
-        gd = p.x.shape[1]
         v0 = p.v
         rho_w = self.proj.deposit(weights, p, lam=lam)
         eps_here = self.interp.value(eps_star, p.cell, lam)
@@ -110,10 +109,8 @@ class JointBalance:
             du = pk.correction_velocity(self.interp.grad(phi, p.cell, lam), eps_here,
                                         p.extra["D"], dt)
             j_w = self.proj.deposit(weights[:, None] * (v0 + du), p, lam=lam)
-            u, u_hat = fr.solve(rho_w, j_w, phi, dt)
+            delta = fr.correction(rho_w, j_w, phi, dt)
             self.frictional_iterations += fr.iterations
-            fr.delta.x.array.reshape(-1, gd)[:] = u.x.array.reshape(-1, gd) - u_hat
-            compat.scatter_forward(fr.delta)
             self.iterations = k
             if phi_old is not None:
                 self.change = self._gmax(phi.x.array - phi_old) / max(self._gmax(phi.x.array),
@@ -136,5 +133,5 @@ class JointBalance:
             r_old = r
             self._target.x.array[:] = eps_star.x.array + F
             target = self._target
-        dv = du + self.interp.value(fr.delta, p.cell, lam)
+        dv = du + self.interp.value(delta, p.cell, lam)
         return phi, dv

@@ -242,11 +242,16 @@ class _FrictionBase(Model):
         v = np.asarray(v, float)
         rho_w = self.proj.deposit(weights, parcels, lam=lam)
         j_w = self.proj.deposit(weights[:, None] * v, parcels, lam=lam)
+        return v + self.interp.value(self.correction(rho_w, j_w, p, dt), parcels.cell, lam)
+
+    def correction(self, rho_w, j_w, p, dt):
+        """delta = u - u_hat of (S2) from the nodal rho_w, j_w and the frictional pressure p
+        (the velocity change the solve makes, a vector P1 Function kept as self.delta)."""
         u, u_hat = self.solve(rho_w, j_w, p, dt)
         self.delta.x.array.reshape(-1, self.gdim)[:] = \
             u.x.array.reshape(-1, self.gdim) - u_hat
         compat.scatter_forward(self.delta)
-        return v + self.interp.value(self.delta, parcels.cell, lam)
+        return self.delta
 
 
 ANGLE = Coefficient("angle_deg", 25.0, "degree", "angle of internal friction phi_f of the beads "
@@ -612,9 +617,10 @@ def dev_strain(u, vdofs, A, c, G, D):
 @njit(cache=True)
 def _shrink_cells(u, vdofs, dg, dgs, A, vol, tau, gamma, lam, r, n_own, alpha):
     """Per owned cell c (P1 velocity u: grad u = sum_k u_k (x) grad l_k, constant in c):
-    D = dev sym grad u; xi = D + lambda / r; gamma = max(0, 1 - tau_y / (r |xi|)) xi;
-    lambda += r (D - gamma), |A| = sqrt(2 A:A).  Returns the integrals of |D|^2, |D - gamma|^2
-    and |gamma - gamma_old|^2 over the owned cells."""
+    D = dev sym grad u, over-relaxed as D_a = alpha D + (1 - alpha) gamma_old; xi = D_a +
+    lambda / r; gamma = max(0, 1 - tau_y / (r |xi|)) xi; lambda += r (D_a - gamma),
+    |A| = sqrt(2 A:A).  Returns the integrals of |D|^2, |D - gamma|^2 and |gamma -
+    gamma_old|^2 over the owned cells."""
     gd = u.shape[1]
     G = np.empty((gd, gd))
     D = np.empty((gd, gd))
