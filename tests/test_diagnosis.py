@@ -157,6 +157,53 @@ def test_chi2_counts_the_flux_level_as_one_correlated_mode():
     assert lev < 0.25 and lev < free / 30
 
 
+def test_the_point_noise_follows_each_bins_own_spread(tmp_path):
+    """A stagnant cap fluctuates more, relative to its speed, than the free stream.  Two lines
+    of 20 bins, v = -0.2 m/s, each run's seed noise 1 % of v, except 5 % in the two bins of each
+    line next to the centre.  The runs' profiles.csv give each bin's time spread in proportion
+    (vy_std).  `noise_shape` reads w = 1 and 5 from them.  The scale s pooled from one seed pair
+    with that shape gives standardised residuals of unit variance in both kinds of bin.  A
+    single pooled s (w = 1) would weigh the cap as if it were as steady as the rest, and its
+    residuals there would have variance 25 / 3.4 = 7.4 (3.4: the mean of rel^2 in 1e-4).
+
+    Tolerances: 2000 draws give each variance to +-0.05 in the cap (4000 samples, the fit
+    line's two bins) and the free stream (36000).  The scale comes from 40 points of one
+    pair, so 1 / s_hat^2 has mean 40 / 38 = 1.05: 0.85-1.25 holds both."""
+    from fempic.observe.measured import write_measured
+    x = np.linspace(-0.019, 0.019, 20)
+    rel = np.where(np.abs(x) < 0.002, 0.05, 0.01)
+    ys = (0.045, 0.05)
+    dirs = []
+    for k in range(2):
+        d = tmp_path / f"run{k}"
+        d.mkdir()
+        write_measured(d / "profiles.csv", {
+            "y": np.repeat(ys, 20), "x": np.tile(x, 2), "vy": np.full(40, -0.2),
+            "vx": np.zeros(40), "vy_std": np.tile(0.2 * rel * (1 + 0.05 * k), 2)},
+            {"mass_flux": 100.0})
+        dirs.append(d)
+    pts = fit.Points(MeasuredData(meta={"mass_flux": 100.0}, columns={
+        "y": np.repeat(ys, 20), "x": np.tile(x, 2), "vy": np.full(40, -0.2)}), hold_out=[0.05])
+    w = fit.noise_shape(dirs, pts)
+    cap = np.tile(np.abs(x) < 0.002, 2)
+    assert w[cap] == pytest.approx(5.0, rel=1e-9) and w[~cap] == pytest.approx(1.0, rel=1e-9)
+    rng = np.random.default_rng(11)
+    z = {True: [], False: []}
+    z1 = {True: [], False: []}
+    for _ in range(2000):
+        a, b = (fit.Model(pts.v * (1 + rel[np.tile(np.arange(20), 2)] * rng.normal(size=40)),
+                          100.0) for _ in range(2))
+        for shape, store in ((w, z), (None, z1)):
+            s = fit.s_sim_pooled([[a, b]], pts, shape)
+            metric = fit.Metric(pts, s * (w if shape is not None else 1.0), 0.0, 0.0)
+            r = (metric.vec(a) / np.sqrt(metric.d))[:-1]      # the last: m_dot
+            for c in (True, False):
+                store[c].append(r[cap[pts.fit] == c])
+    for c in (True, False):
+        assert 0.85 < np.var(np.concatenate(z[c])) < 1.25
+    assert np.var(np.concatenate(z1[True])) > 5.0      # the single pooled s: the cap misweighed
+
+
 def test_free_directions_are_fitted_in_closed_form():
     """Metric.with_free on a known response: a model that misses the data by exactly
     1.5 J1 - 0.7 J2 (J1, J2 two free directions; m_dot included) has chi^2 0 to round-off and

@@ -18,10 +18,12 @@ The diagnosis, step by step (``diagnose``):
    uses the others and m_dot.  With one group, m_dot is held out instead.  The gain's Delta
    counts a bin the model leaves empty where the data flow as a 100 % miss (`delta_detail`).
 2. The noise (`fit.Metric`): each point has the camera's error (the data's vy_err; 0 if absent)
-   and the simulation's point noise s_sim (the relative rms difference of the base run and the
-   base run with another seed, over sqrt 2); the simulation's flux level is one correlated
-   mode known to s_level (the base run's batch-means error of m_dot, relative):
-   C = diag(vy_err^2 + (s_sim v)^2) + g g', g = s_level (v, m_dot); chi^2 = r' C^-1 r.
+   and the simulation's point noise s_sim_i = s w_i: w_i the base pair's own spread of the
+   bin (`fit.noise_shape`: a stagnant cap fluctuates several times more, relative to its
+   speed, than the free stream), s the relative rms difference of the base run and the base
+   run with another seed, over sqrt 2, in units of w; the simulation's flux level is one
+   correlated mode known to s_level (the base run's batch-means error of m_dot, relative):
+   C = diag(vy_err^2 + (s_sim_i v)^2) + g g', g = s_level (v, m_dot); chi^2 = r' C^-1 r.
    With a resolution check (`--resolution-check F`) the base's difference from a run with
    mesh.size / F and time.dt / F, the model's discretisation error, is a free direction.
 3. Runs: the base case, its re-seed, and for each solver candidate (parameter or physics) one
@@ -37,7 +39,11 @@ The diagnosis, step by step (``diagnose``):
    interval, so the next run is half that interval further out.  A refined candidate's
    value, chi^2 and Delta are those of the model at its minimum (the least chi^2 of noisy
    runs would be biased low).  A candidate whose straight-line fit lands on the far side of
-   the case value from its probe, where it would be a cause, first gets a mirrored probe run.
+   the case value from its probe, where it would be a cause, first gets a mirrored probe run;
+   when after the refinement (refine > 0) no candidate fits (the least chi^2 above its 1 %
+   level), every solver candidate whose runs lie on one side of the case value gets one, and
+   the best of them are refined again (a response that is not monotonic can fit the shape on
+   one side and the level on the other).
 5. Decision, on chi^2 / B (B = max(1, chi^2_best / dof), the Birge ratio: the noise scaled up
    when the best fit is worse than the errors say): the best candidate is the cause if it
    lowers chi^2 below the base case's by more than chi2.isf(0.01 / N, 1) (N candidates: the
@@ -71,7 +77,7 @@ from fempic.study.effects import (EFFECTS, apply_effects, camera_sample, case_va
                                   split_effects)
 from fempic.study.fit import (Metric, Model, Points, bracket, data_error, delta_detail,
                               delta_of, interp_model, linear_fit, members_for, minimise_1d,
-                              model_minimum, nearest_line, profile_rows, profiles_of, response,
+                              model_minimum, nearest_line, noise_shape, profile_rows, profiles_of, response,
                               s_sim_pooled, sample, slope, stderr_of)
 from fempic.observe.measured import write_measured
 
@@ -362,7 +368,11 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     profs = [_profiles(d, members) for _, d in jobs]
     models = [Model(sample(pr, pts, camera), r["m_dot"]) for pr, r in zip(profs, sums)]
     base, reseed = models[0], models[1]
-    s_sim = s_sim_pooled([[base, reseed]], pts)
+    # the point noise varies over the points as the base's own spread does (noise_shape);
+    # its scale, and the pooled s_sim, from the seed pair (or all 2K members of an ensemble)
+    shape = noise_shape([runs.ensemble_dir(d, members) for _, d in jobs[:2]], pts)
+    groups = [[base, reseed]]
+    s_sim = s_sim_pooled(groups, pts)
     s_pair = s_sim
     if members > 1:
         # one run's noise from the spread of all 2K members (many more realisations than one
@@ -371,12 +381,13 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
                    for _, dd in runs.member_jobs(c, d, members)] for c, d in jobs[:2]]
         s_single = s_sim_pooled(groups, pts)
         s_sim = s_single / math.sqrt(members)
+    s_point = s_sim_pooled(groups, pts, shape) / math.sqrt(members) * shape
     windows = _windows([dd for c, d in jobs[:2] for _, dd in runs.member_jobs(c, d, members)])
     s_sim_m = abs(base.m_dot - reseed.m_dot) / math.sqrt(2) / (pts.m_dot or 1.0)
     m_err = sums[0].get("m_dot_err")
     s_level = (m_err / base.m_dot if m_err is not None and np.isfinite(m_err) and base.m_dot > 0
                else s_sim_m)
-    metric = Metric(pts, s_sim, s_sim_m, s_level)
+    metric = Metric(pts, s_point, s_sim_m, s_level)
     disc, e_disc = None, []
     if fine_sum is not None and "failed" in fine_sum:
         failed["base (finer)"] = fine_sum["failed"]
@@ -429,32 +440,46 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
                    failed, camera, chi2_0, n_all=len(results), members=members)
     # 4. refine the best solver candidates with real runs
     order = sorted(cands, key=lambda n: results[n]["chi2"])[:max(0, refine)]
+    dof = max(1, n_fit - 1)
 
     def one(n, sub=None):
         how = run if sub is None else runs.ensemble_runner(runs.runner(sub, reuse=True),
                                                            members, sub)
         return _refine(n, results[n], case, pts, metric, runs_dir, how, max_runs, log, failed,
                        camera, members)
-    if MPI.COMM_WORLD.size == 1:        # serial: the candidates' runs side by side (threads)
-        from concurrent.futures import ThreadPoolExecutor
-        with ThreadPoolExecutor(max_workers=runs.workers_for(len(order))) as pool:
-            refined = list(pool.map(one, order))
-    elif batch_run is None:             # mpirun: each candidate refined by a group of ranks
-        refined = runs.spread(order, lambda n, sub: (one(n, sub), dict(failed)), log=log)
-        for _, f in refined:
-            failed.update(f)
-        refined = [r for r, _ in refined]
-    else:
-        refined = [one(n) for n in order]
-    results.update(zip(order, refined))
+    def refine_all(order):
+        if MPI.COMM_WORLD.size == 1:    # serial: the candidates' runs side by side (threads)
+            from concurrent.futures import ThreadPoolExecutor
+            with ThreadPoolExecutor(max_workers=runs.workers_for(len(order))) as pool:
+                refined = list(pool.map(one, order))
+        elif batch_run is None:         # mpirun: each candidate refined by a group of ranks
+            refined = runs.spread(order, lambda n, sub: (one(n, sub), dict(failed)), log=log)
+            for _, f in refined:
+                failed.update(f)
+            refined = [r for r, _ in refined]
+        else:
+            refined = [one(n) for n in order]
+        results.update(zip(order, refined))
+    refine_all(order)
+    # nothing fits (chi^2 above its 1 % level): the side of the case value that no run has
+    # seen may hold the answer (a response that is not monotonic: one side can fit the
+    # profile's shape while the other fits its level); every solver candidate whose runs lie
+    # on one side gets the mirrored run, and the best of them are refined from there
+    from scipy.stats import chi2 as chi2_dist
+    poor = float(chi2_dist.isf(CAUSE_P, dof))
+    if refine > 0 and results and min(r["chi2"] for r in results.values()) > poor:
+        mirrored = _mirror_probes(results, cands, probes, case, pts, metric, runs_dir,
+                                  batch_run, log, failed, camera, chi2_0, n_all=len(results),
+                                  members=members, select="one_sided")
+        again = [n for n in sorted(cands, key=lambda n: results[n]["chi2"])[:max(0, refine)]
+                 if n in mirrored]
+        refine_all(again)
 
     # 5. decision
     best = min(results, key=lambda n: results[n]["chi2"]) if results else None
-    dof = max(1, n_fit - 1)
     birge = max(1.0, results[best]["chi2"] / dof) if best else 1.0
     # the best of N one-parameter fits improves chi^2 by chance more often than one does:
     # the 1 % level is taken over all N (Bonferroni), chi2.isf(0.01 / N, 1)
-    from scipy.stats import chi2 as chi2_dist
     cause_chi2 = float(chi2_dist.isf(CAUSE_P / max(1, len(results)), 1))
     cause = best if best and (chi2_0 - results[best]["chi2"]) / birge > cause_chi2 else "none"
     # and it must do better on the data the fit did not use: the held-out lines' Delta (with
@@ -535,6 +560,9 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
                    s_sim_one_run=s_single, s_sim_ensemble_pair=s_pair, data_error=s_data,
                    members=members, window_factor=w, sample_window=case.time.sample_window,
                    s_sim_case_window=s_case, window_tried=tried, windows=windows,
+                   point_noise=dict(median=float(np.median(s_point[pts.fit])),
+                                    max=float(np.max(s_point[pts.fit])),
+                                    above_median=int(np.sum(shape[pts.fit] > 1.0))),
                    s_sim_below_data=bool(s_data is None or s_sim <= s_data),
                    s_sim_short_by=(None if s_data is None or s_sim <= s_data
                                    else s_sim / s_data),
@@ -718,26 +746,32 @@ def _profiles(run_dir, members):
 
 
 def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_run, log,
-                   failed, camera, chi2_0, n_all, members=1):
-    """Step 3's second probe, on the far side: a candidate whose straight-line fit lands on
-    the other side of the case value from its probe (the probe stepped away from the truth),
-    and whose fit there would be a cause (chi^2 gain above chi2.isf(0.01 / N, 1)), gets a
-    run mirrored about the case value, u0 - (u1 - u0) (within its range and a valid case),
-    and is scored on the piecewise-linear model through its three runs.  The mirrored runs
-    of a case are the same for every data set, so a shared runs directory makes them once."""
+                   failed, camera, chi2_0, n_all, members=1, select="far"):
+    """The second probe, on the other side: a run mirrored about the case value,
+    u0 - (u1 - u0) (u1 the probe; within the range and a valid case), after which the
+    candidate is scored on the piecewise-linear model through its runs.  Who gets one:
+    select "far" (step 3): a candidate whose straight-line fit lands on the other side of the
+    case value from its probe (the probe stepped away from the truth), and whose fit there
+    would be a cause (chi^2 gain above chi2.isf(0.01 / N, 1)); "one_sided" (after step 4,
+    when no candidate fits): every candidate whose runs all lie on one side of the case
+    value.  The mirrored runs of a case are the same for every data set, so a shared runs
+    directory makes them once.  Returns the names that got one."""
     from scipy.stats import chi2 as chi2_dist
     from fempic.study import runner as runs
     level = float(chi2_dist.isf(CAUSE_P / max(1, n_all), 1))
     jobs, who = [], []
     for n, q0 in cands.items():
         r, e = results[n], EFFECTS[n]
-        if not r["far"] or chi2_0 - r["chi2"] <= level:
-            continue
         lo_u, hi_u = e.u_bounds()
         u0, u1 = float(e.to_u(q0)), float(e.to_u(probes[n]))
         um = float(np.clip(2 * u0 - u1, lo_u, hi_u))
         if abs(um - u0) < 1e-9 * (hi_u - lo_u):
             continue                    # the case value is at the edge of the range
+        if select == "far" and (not r["far"] or chi2_0 - r["chi2"] <= level):
+            continue
+        us = [ue for ue, _ in r["evals"]]
+        if select == "one_sided" and not (min(us) >= u0 - 1e-12 or max(us) <= u0 + 1e-12):
+            continue
         q = e.from_u(um)
         try:
             jobs.append((apply_effects(case, {n: q}), runs_dir / f"{n}={q:.6g}"))
@@ -746,7 +780,7 @@ def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_ru
             continue
         who.append((n, um))
     if not jobs:
-        return
+        return []
     log("diagnose: far-side probes for " + ", ".join(n for n, _ in who))
     sums = runs.run_ensembles(jobs, members, log=log, run=batch_run, tolerate=True, reuse=True)
     for (n, um), (_, d), summ in zip(who, jobs, sums):
@@ -760,6 +794,7 @@ def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_ru
         u, c2 = model_minimum(r["evals"], metric, *e.u_bounds())
         r.update(value=e.from_u(u), u=u, chi2=c2, model=interp_model(r["evals"], u),
                  runs=r["runs"] + 1)
+    return [n for n, _ in who]
 
 
 def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed, camera=None,

@@ -15,8 +15,8 @@ from fempic.observe import observables as obs
 from fempic.study.effects import EFFECTS, camera_view
 
 __all__ = ["Metric", "Model", "Points", "bracket", "delta_detail", "delta_of", "interp_model",
-           "linear_fit", "minimise_1d", "model_minimum", "nearest_line", "profile_rows",
-           "profiles_of", "response", "sample", "slope", "stderr_of"]
+           "linear_fit", "minimise_1d", "model_minimum", "nearest_line", "noise_shape",
+           "profile_rows", "profiles_of", "response", "sample", "slope", "stderr_of"]
 
 
 def nearest_line(ys, y):
@@ -118,11 +118,12 @@ class Model:
         self.v, self.m_dot = np.asarray(v, float), float(m_dot)
 
 
-def s_sim_pooled(groups, pts):
+def s_sim_pooled(groups, pts, shape=None):
     """A single run's relative point noise from groups of runs of the same case with
     different seeds (each group one case: the base and its re-seed), pooled over the groups:
-    sqrt(mean_i [sum_g sum_k (v_gki - vbar_gi)^2 / (sum_g (K_g - 1))] / v_i^2) over the points
-    where every run has a value (v the data).  Two runs of one case, [[a, b]]:
+    sqrt(mean_i [sum_g sum_k (v_gki - vbar_gi)^2 / (sum_g (K_g - 1))] / (w_i v_i)^2) over the
+    points where every run has a value (v the data, w the `noise_shape`, default 1): the
+    scale s of the point noise s w_i.  Two runs of one case, [[a, b]], w = 1:
     rms((v_a - v_b) / v) / sqrt(2)."""
     ok = pts.v != 0
     for g in groups:
@@ -133,7 +134,50 @@ def s_sim_pooled(groups, pts):
         return float("nan")
     ss = sum(np.sum([(m.v[ok] - np.mean([q.v[ok] for q in g], axis=0)) ** 2 for m in g], axis=0)
              for g in groups)
-    return float(np.sqrt(np.mean(ss / dof / pts.v[ok] ** 2)))
+    w = np.ones_like(pts.v) if shape is None else np.asarray(shape, float)
+    return float(np.sqrt(np.mean(ss / dof / (w[ok] * pts.v[ok]) ** 2)))
+
+
+def noise_shape(run_dirs, pts):
+    """How the simulation's relative point noise varies over the points: w_i =
+    max(r_i, median r), r_i the rms over `run_dirs` of each bin's vy_std / |vy| (a run's time
+    spread of the bin's mean, or an ensemble's spread over its members) interpolated at the
+    points like `sample`.  A bin where the bed barely moves (a stagnant cap on the obstacle)
+    fluctuates several times more, relative to its mean, than the free stream; the pooled s_sim
+    alone would weigh it as if it were as steady.  Points no quieter than the median are
+    weighed alike (w = median: a short window's spread is itself noisy, so no point is made
+    quieter than the typical one), and w is normalised to median 1; a point without a spread
+    (an empty bin) gets 1.  Returns w (over all points)."""
+    rel = []
+    for d in run_dirs:
+        rows = profile_rows_with_spread(Path(d))
+        out = np.full(pts.v.shape, np.nan)
+        for i, y in enumerate(pts.ys):
+            sel = pts.line == i
+            y_sim = nearest_line(sorted({r["y"] for r in rows}), y)
+            x, vy = obs.select_line(rows, y_sim)
+            _, sd = obs.select_line(rows, y_sim, key="vy_std")
+            ok = np.isfinite(vy) & np.isfinite(sd) & (vy != 0)
+            if ok.sum() >= 2:
+                out[sel] = np.interp(pts.x[sel], x[ok], np.abs(sd[ok] / vy[ok]))
+        rel.append(out ** 2)
+    with np.errstate(invalid="ignore"):
+        r = np.sqrt(np.nanmean(rel, axis=0)) if rel else np.full(pts.v.shape, np.nan)
+    if not np.isfinite(r).any():
+        return np.ones_like(pts.v)
+    med = float(np.nanmedian(r))
+    if not med > 0:
+        return np.ones_like(pts.v)
+    return np.where(np.isfinite(r), np.maximum(r, med) / med, 1.0)
+
+
+def profile_rows_with_spread(out):
+    """profile_rows with each bin's vy_std (NaN where profiles.csv has none)."""
+    from fempic.observe.measured import read_measured
+    c = read_measured(out / "profiles.csv").columns
+    sd = c.get("vy_std", np.full(c["y"].size, np.nan))
+    return [dict(y=float(c["y"][i]), x=float(c["x"][i]), vy=float(c["vy"][i]),
+                 vy_std=float(sd[i])) for i in range(c["y"].size)]
 
 
 def data_error(pts):
@@ -158,9 +202,10 @@ class Metric:
     """The noise model of a diagnosis and its chi^2 over the fit points (and m_dot, where the
     fit uses it):
 
-        C = diag(err_i^2 + (s_sim v_i)^2)  +  g g',     g = s_level (v_1, ..., v_n, m_dot)
+        C = diag(err_i^2 + (s_sim_i v_i)^2)  +  g g',     g = s_level (v_1, ..., v_n, m_dot)
 
-    err_i the camera's error, s_sim the simulation's relative point noise (base vs re-seed),
+    err_i the camera's error, s_sim_i the simulation's relative point noise (base vs re-seed;
+    a number, or one per point: s w_i with the `noise_shape` w),
     and g the simulation's flux level, known only to s_level (the base run's batch-means
     error of m_dot, relative): every velocity and m_dot scale with it together, so this part of
     the noise is one correlated mode, not n independent ones (without it, any candidate that
@@ -179,7 +224,8 @@ class Metric:
         self.pts, self.mask = pts, (pts.fit if mask is None else mask)
         self.m_on = mask is None and pts.m_fit
         v = pts.v[self.mask]
-        d = pts.err[self.mask] ** 2 + (s_sim * v) ** 2
+        s_i = np.broadcast_to(np.asarray(s_sim, float), pts.v.shape)[self.mask]
+        d = pts.err[self.mask] ** 2 + (s_i * v) ** 2
         g = s_level * v
         if self.m_on:
             d = np.append(d, pts.m_dot_err ** 2 + (s_sim_m * pts.m_dot) ** 2)
