@@ -216,7 +216,7 @@ def summarise(sim: Simulation, observer: Observer, wall_time):
         parcels=mb["parcels"]["inside"], cells=int(n_cells), steps=sim.nstep, time=sim.t,
         ranks=comm.size, wall_time_s=wall_time, timing=dict(sim.timing),
         mass_balance=mb, stats=dict(sim.stats), solver=sim.health.summary(),
-        case=case_to_dict(case))
+        notes=list(sim.notes), case=case_to_dict(case))
     return summary, out["profiles"], out["field"]
 
 
@@ -574,6 +574,7 @@ def format_summary(summary: Mapping, out=None) -> str:
                  f"exited {mb['exited']:.5g} + lost {mb['lost']:.3g} kg")
     lines.append(f"{summary['steps']} steps, {summary['cells']} cells, {summary['parcels']} "
                  f"parcels, {summary['ranks']} rank(s), {summary['wall_time_s']:.0f} s wall")
+    lines += [f"note: {n}" for n in summary.get("notes", ())]
     if out is not None:
         lines.append(f"outputs in {out}/: summary.json, case.toml, profiles.csv, m_dot.csv, "
                      "fields.xdmf, particles_mean.xdmf, parcels.xdmf, profiles.png, field.png, "

@@ -67,6 +67,7 @@ from fempic.fem.locate import CellGeometry, Locator
 from fempic.gas import GasSolver
 from fempic.health import SolverHealth
 from fempic.models.balance import JointBalance
+from fempic.models.wall_friction import lock_check
 from fempic.particles.feed import SiloFeed
 from fempic.particles.fill import Lattice
 from fempic.particles.migration import migrate
@@ -190,6 +191,13 @@ class Simulation:
                              par.eps_feed, self.v_parcel, max(case.mesh.size, 2 * d), self.gdim,
                              np.random.default_rng(par.seed + 1))
         self.feed_comm = self._feed_group()
+        # what the run reports about its own set-up (summary.json "notes")
+        self.notes = []
+        if self.friction is not None and self.friction.active:
+            msg = lock_check(self.stress.tau, par.density, G, self.depth, self.friction.mu_w,
+                             par.eps_cp, par.eps_feed, self.friction.janssen_k)
+            if msg:
+                self.notes.append(msg)
         self.phi = None
         self.fed = 0          # parcels fed by the silo so far (global)
         self._lam = None      # (positions array, their barycentric coordinates)

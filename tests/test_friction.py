@@ -13,6 +13,9 @@ References:
    upwards everywhere, as Janssen assumes.  The granular pressure of the settled bed (phi,
    fempic.models.stress) is compared with the balance integrated on the bed's own measured eps_p
    profile.
+3. The locking fraction in closed form: with beta = 1 eq. 9 is tau_p = p_s eps / (eps_cp - eps),
+   and tau_p = tau_inf(eps) = rho_p eps g D / (2 mu_w K) has the root
+   eps_lock = eps_cp - 2 mu_w K p_s / (rho_p g D).
 """
 import math
 
@@ -22,7 +25,9 @@ from hypothesis import given, settings, strategies as st
 from mpi4py import MPI
 
 from fempic.case import CaseError, load_case
-from fempic.models.wall_friction import SideWallFriction, janssen_stress
+from fempic.models.stress import HarrisCrighton
+from fempic.models.wall_friction import (SideWallFriction, janssen_stress, lock_check,
+                                         locking_fraction)
 from fempic.simulation import G, Simulation
 
 
@@ -52,6 +57,26 @@ def test_friction_never_accelerates_nor_reverses(mu_w, tau, eps, D, vx, vy):
     w = fr.apply(v, np.array([tau]), np.array([eps]), 2474.0, np.array([D]), 5e-4)
     assert np.linalg.norm(w) <= np.linalg.norm(v) + 1e-15
     assert float(np.dot(w[0], v[0])) >= 0.0       # Coulomb friction stops, never pushes back
+
+
+def test_the_bed_that_the_walls_hold_by_its_own_stress():
+    """Reference 3: eps_lock against its closed form for beta = 1 (root-finding tolerance);
+    then the DEM channel's set-up (eq. 9 as in Table 3, D = 6 mm, mu_w = 0.3): a feed band at
+    0.55 has tau_p = 100 * 0.55^3 / 0.05 = 333 Pa against tau_inf = 135 Pa, so it hangs and the
+    run says so; with p_s = 1 Pa eps_lock = 0.5985 lies above it and nothing is said."""
+    rho_p, D, mu_w, K = 2500.0, 0.006, 0.3, 0.8
+    for p_s in (1.0, 10.0, 50.0):
+        hc = HarrisCrighton(p_s, 1.0, 1e-7, 0.6)
+        exact = 0.6 - 2 * mu_w * K * p_s / (rho_p * G * D)
+        assert locking_fraction(hc.tau, rho_p, G, D, mu_w, 0.6, K) == pytest.approx(exact,
+                                                                                    abs=1e-9)
+    assert locking_fraction(HarrisCrighton(100.0, 3.0, 1e-7, 0.6).tau, rho_p, G, D, 0.0,
+                            0.6) is None
+    hc = HarrisCrighton(100.0, 3.0, 1e-7, 0.6)
+    msg = lock_check(hc.tau, rho_p, G, D, 0.3, 0.6, 0.55)
+    assert msg is not None and "332.8 Pa" in msg and "134.9 Pa" in msg
+    assert lock_check(HarrisCrighton(1.0, 3.0, 1e-7, 0.6).tau, rho_p, G, D, 0.3, 0.6,
+                      0.55) is None
 
 
 def test_side_wall_friction_is_a_quasi_2d_model():

@@ -18,6 +18,14 @@ against the parcel's in-plane velocity.  This is Janssen's wall friction, the re
 narrow silo does not press on the bottom with its whole weight: where it acts alone, tau_p
 saturates at rho_p eps_p g D / (2 mu_w K) at depth (``janssen_stress``).
 
+tau_p here is eq. 9's stress, a function of eps_p alone, not the load the bed carries.  A bed
+packed so densely that tau_p(eps_p) exceeds that saturated stress is pressed on the walls hard
+enough to carry its own weight with nothing above it: the walls hold it, however little rests
+on it (``locking_fraction``: eps_lock, where tau_p(eps) = rho_p eps g D / (2 mu_w K)).  Real beads
+press on the walls only as hard as the load they carry, so a stress law whose eps_lock lies
+below the packing the bed has (a fed band at eps_feed) makes a column that hangs on the walls
+and gives way in turns; the run reports it (``lock_check``).
+
 Coulomb friction is rate independent and can hold a parcel still.  It is integrated over the
 step exactly for a_w frozen (dv/dt = -a_w v / |v|), together with the implicit drag factor
 1 / (1 + D_p dt) that the packing correction also carries (fempic.models.stress):
@@ -39,7 +47,7 @@ import numpy as np
 
 from fempic.registry import Coefficient
 
-__all__ = ["SideWallFriction", "janssen_stress"]
+__all__ = ["SideWallFriction", "janssen_stress", "locking_fraction", "lock_check"]
 
 
 class SideWallFriction:
@@ -85,3 +93,35 @@ def janssen_stress(rho_p, eps_p, g, depth, mu_w, janssen_k=1.0):
     tau_inf = rho_p eps_p g D / (2 mu_w K) (Pa): (F1) with a_w = g."""
     return rho_p * eps_p * g * depth / (2.0 * mu_w * janssen_k)
 
+
+
+def locking_fraction(tau_p, rho_p, g, depth, mu_w, eps_max, janssen_k=1.0):
+    """eps_lock: the volume fraction above which (F1) alone holds a bed at rest, with nothing
+    resting on it: the root of tau_p(eps) = janssen_stress(rho_p, eps, g, D, mu_w, K) in
+    (0, eps_max) (unique: tau_p / eps_p rises with eps_p for eq. 9).  tau_p: a callable
+    eps -> Pa (fempic.models.stress's tau).  None when mu_w K = 0 (nothing locks) or when
+    tau_p stays below the saturated stress up to eps_max."""
+    from scipy.optimize import brentq
+    if not mu_w * janssen_k > 0:
+        return None
+    f = lambda e: float(tau_p(np.array([e]))[0]) - janssen_stress(  # noqa: E731
+        rho_p, e, g, depth, mu_w, janssen_k)
+    lo, hi = 1e-6, eps_max * (1.0 - 1e-9)
+    if f(hi) <= 0.0:
+        return None
+    return float(brentq(f, lo, hi, xtol=1e-12))
+
+
+def lock_check(tau_p, rho_p, g, depth, mu_w, eps_max, eps_bed, janssen_k=1.0):
+    """The sentence a run reports when a bed at eps_bed (the feed's eps_feed) would hang on
+    the front/back walls by its own stress-law pressure (eps_bed >= eps_lock), else None."""
+    e_lock = locking_fraction(tau_p, rho_p, g, depth, mu_w, eps_max, janssen_k)
+    if e_lock is None or eps_bed < e_lock:
+        return None
+    t = float(tau_p(np.array([eps_bed]))[0])
+    t_sat = janssen_stress(rho_p, eps_bed, g, depth, mu_w, janssen_k)
+    return (f"walls.mu_w = {mu_w:g}: a bed at eps_p = {eps_bed:g} has tau_p = {t:.4g} Pa (eq. "
+            f"9), above the {t_sat:.4g} Pa at which the front/back walls carry its weight "
+            f"(eq. F1), so such a bed hangs on the walls with nothing resting on it (eps_lock "
+            f"= {e_lock:.4g}): a fed column locks and gives way in turns.  A softer stress "
+            "law (a smaller stress.p_s) keeps eps_lock above the bed's packing")
