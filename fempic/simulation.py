@@ -61,13 +61,13 @@ from mpi4py import MPI
 
 from fempic.case import Case
 from fempic.errors import MassBalanceError
-from fempic.fem.geometry import TAGS, create_domain
+from fempic.fem.geometry import TAGS, create_domain, in_obstacle
 from fempic.fem.interpolation import Interpolator
 from fempic.fem.locate import CellGeometry, Locator
 from fempic.gas import GasSolver
 from fempic.health import SolverHealth
 from fempic.models.balance import JointBalance
-from fempic.models.wall_friction import lock_check
+from fempic.models.wall_friction import ColumnLoad, lock_check
 from fempic.particles.feed import SiloFeed
 from fempic.particles.fill import Lattice
 from fempic.particles.migration import migrate
@@ -191,9 +191,25 @@ class Simulation:
                              par.eps_feed, self.v_parcel, max(case.mesh.size, 2 * d), self.gdim,
                              np.random.default_rng(par.seed + 1))
         self.feed_comm = self._feed_group()
+        # the walls press with no more than each column's Janssen load (walls.wall_stress)
+        self.column_load = None
+        if (self.friction is not None and self.friction.active
+                and self.friction.wall_stress == "column"):
+            fr, h = self.friction, case.mesh.size
+            self.column_load = ColumnLoad(
+                (-geo.width / 2, geo.width / 2),
+                (-geo.outlet_height, geo.height + geo.feed_height), h, h, self.depth, fr.mu_w,
+                fr.janssen_k, par.density, -self.g_eff[1], comm=comm)
+            X, Y = self.column_load.bin_centres()
+            # a bin the obstacle touches: any of 5 x 5 points in it inside the obstacle
+            off = (np.arange(5) - 2) / 5.0
+            cl = self.column_load
+            self.column_load.solid = np.any([in_obstacle(case, X + a * cl.dx, Y + b * cl.dy)
+                                             for a in off for b in off], axis=0)
         # what the run reports about its own set-up (summary.json "notes")
         self.notes = []
-        if self.friction is not None and self.friction.active:
+        if (self.friction is not None and self.friction.active
+                and self.friction.wall_stress == "tau_p"):
             msg = lock_check(self.stress.tau, par.density, G, self.depth, self.friction.mu_w,
                              par.eps_cp, par.eps_feed, self.friction.janssen_k)
             if msg:
@@ -444,6 +460,9 @@ class Simulation:
         if self.friction is not None:
             tau_p = (self.stress.tau(eps_p) if self.phi is None
                      else self.interp.value(self.phi, p.cell, lam))
+            if self.column_load is not None:
+                self.column_load.update(p.x, p.volume())
+                tau_p = np.minimum(tau_p, self.column_load.at(p.x))
             v_star = self.friction.apply(v_star, tau_p, eps_p, p.rho, D, dt)
         # what the parcels received from the gas this step, deposited where they were; the gas
         # feels -beta v_g + (beta v_p): drag implicit in the gas too

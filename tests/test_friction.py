@@ -13,7 +13,9 @@ References:
    upwards everywhere, as Janssen assumes.  The granular pressure of the settled bed (phi,
    fempic.models.stress) is compared with the balance integrated on the bed's own measured eps_p
    profile.
-3. The locking fraction in closed form: with beta = 1 eq. 9 is tau_p = p_s eps / (eps_cp - eps),
+3. (J1), the column load, is Janssen's balance (reference 2) integrated down each column: for a
+   uniform bed of height H it is tau_inf (1 - exp(-(H - y) / lambda)).
+4. The locking fraction in closed form: with beta = 1 eq. 9 is tau_p = p_s eps / (eps_cp - eps),
    and tau_p = tau_inf(eps) = rho_p eps g D / (2 mu_w K) has the root
    eps_lock = eps_cp - 2 mu_w K p_s / (rho_p g D).
 """
@@ -26,8 +28,8 @@ from mpi4py import MPI
 
 from fempic.case import CaseError, load_case
 from fempic.models.stress import HarrisCrighton
-from fempic.models.wall_friction import (SideWallFriction, janssen_stress, lock_check,
-                                         locking_fraction)
+from fempic.models.wall_friction import (ColumnLoad, SideWallFriction, janssen_stress,
+                                         lock_check, locking_fraction)
 from fempic.simulation import G, Simulation
 
 
@@ -60,7 +62,7 @@ def test_friction_never_accelerates_nor_reverses(mu_w, tau, eps, D, vx, vy):
 
 
 def test_the_bed_that_the_walls_hold_by_its_own_stress():
-    """Reference 3: eps_lock against its closed form for beta = 1 (root-finding tolerance);
+    """Reference 4: eps_lock against its closed form for beta = 1 (root-finding tolerance);
     then the DEM channel's set-up (eq. 9 as in Table 3, D = 6 mm, mu_w = 0.3): a feed band at
     0.55 has tau_p = 100 * 0.55^3 / 0.05 = 333 Pa against tau_inf = 135 Pa, so it hangs and the
     run says so; with p_s = 1 Pa eps_lock = 0.5985 lies above it and nothing is said."""
@@ -77,6 +79,38 @@ def test_the_bed_that_the_walls_hold_by_its_own_stress():
     assert msg is not None and "332.8 Pa" in msg and "134.9 Pa" in msg
     assert lock_check(HarrisCrighton(1.0, 3.0, 1e-7, 0.6).tau, rho_p, G, D, 0.3, 0.6,
                       0.55) is None
+
+
+def test_the_column_load_is_janssens_and_the_obstacle_carries_what_rests_on_it():
+    """Reference 3 on a bed of known eps_p: 0.55 in 0 < y < 0.2 m, two 10 mm columns of 2 mm
+    bins, D = 6 mm, mu_w = 0.3 (lambda = 10 mm, tau_inf = 134.9 Pa).  The parcels lie on a
+    regular lattice, so each bin holds the same volume and (J1)'s bin-wise exact step gives
+    the closed form at the bin edges to round-off (1e-9 relative) and between them within the
+    linear interpolation's error (the curvature over one 2 mm bin: < 2 % of tau_inf).  A solid
+    bin at 0.1 m in the second column (the obstacle) restarts its load at 0 below it:
+    tau_inf (1 - exp(-(0.098 - y) / lambda)) there."""
+    D, mu_w, rho_p, eps = 0.006, 0.3, 2500.0, 0.55
+    solid = np.zeros((2, 100), bool)
+    solid[1, 49] = True                                 # the bin 0.098 < y < 0.100
+    cl = ColumnLoad((-0.01, 0.01), (0.0, 0.2), 0.01, 0.002, D, mu_w, 1.0, rho_p, G, solid)
+    nx, ny = 40, 400                                    # 4 x 4 points per bin
+    X, Y = np.meshgrid((np.arange(nx) + 0.5) * 0.02 / nx - 0.01, (np.arange(ny) + 0.5) * 0.2 / ny,
+                       indexing="ij")
+    x = np.c_[X.ravel(), Y.ravel()]
+    vol = np.full(x.shape[0], eps * 0.02 * 0.2 * D / x.shape[0])
+    cl.update(x, vol)
+    lam, t_inf = D / (2 * mu_w), janssen_stress(rho_p, eps, G, D, mu_w)
+    y = np.linspace(0.0, 0.2, 101)
+    free = t_inf * (1 - np.exp(-(0.2 - y) / lam))
+    assert cl.edges[0] == pytest.approx(free, rel=1e-9)
+    below = y <= 0.098 + 1e-12
+    restarted = np.where(below, t_inf * (1 - np.exp(-(0.098 - np.minimum(y, 0.098)) / lam)),
+                         free)
+    restarted[49] = 0.0                                 # the solid bin's bottom edge
+    assert cl.edges[1] == pytest.approx(restarted, rel=1e-9, abs=1e-9)
+    ym = 0.001 + 0.002 * np.arange(100)                 # bin centres
+    mid = cl.at(np.c_[np.full(100, -0.005), ym])
+    assert np.max(np.abs(mid - t_inf * (1 - np.exp(-(0.2 - ym) / lam)))) < 0.02 * t_inf
 
 
 def test_side_wall_friction_is_a_quasi_2d_model():

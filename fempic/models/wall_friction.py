@@ -26,6 +26,19 @@ press on the walls only as hard as the load they carry, so a stress law whose ep
 below the packing the bed has (a fed band at eps_feed) makes a column that hangs on the walls
 and gives way in turns; the run reports it (``lock_check``).
 
+``walls.wall_stress = "column"`` presses on the walls with no more than the load each column
+carries: tau_w = min(tau_p, sigma_J), sigma_J the Janssen stress of the material above the
+parcel in its column (``ColumnLoad``), integrated down from the top over bins of the column,
+each of uniform eps_p (exact for (J1) within a bin),
+
+    d(sigma_J)/d(depth) = rho_p eps_p g - 2 mu_w K sigma_J / D,                     (J1)
+    sigma_J(bottom of bin) = sigma_J(top) e^{-h / lambda} + rho_p eps_p g lambda (1 - e^{-h / lambda}),
+    lambda = D / (2 mu_w K),
+
+restarted at 0 under the obstacle (it carries what rests on it).  With it the walls' friction
+per unit volume, 2 mu_w K tau_w / D <= rho_p eps_p g - d(sigma_J)/d(depth), never exceeds the
+weight of the bed it acts on: nothing locks.  "tau_p" (the default) is (F1) as above.
+
 Coulomb friction is rate independent and can hold a parcel still.  It is integrated over the
 step exactly for a_w frozen (dv/dt = -a_w v / |v|), together with the implicit drag factor
 1 / (1 + D_p dt) that the packing correction also carries (fempic.models.stress):
@@ -44,10 +57,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from mpi4py import MPI
 
 from fempic.registry import Coefficient
 
-__all__ = ["SideWallFriction", "janssen_stress", "locking_fraction", "lock_check"]
+__all__ = ["ColumnLoad", "SideWallFriction", "janssen_stress", "locking_fraction",
+           "lock_check"]
 
 
 class SideWallFriction:
@@ -61,16 +76,23 @@ class SideWallFriction:
                     "the front/back walls of the quasi-2D channel (side_wall_friction, eq. F1); "
                     "0 = off", lo=0.0),
         Coefficient("janssen_k", 1.0, "-", "ratio of the wall-normal stress on the front/back "
-                    "walls to tau_p (1: eq 9's stress is isotropic)", lo=0.0))
+                    "walls to tau_p (1: eq 9's stress is isotropic)", lo=0.0),
+        Coefficient("wall_stress", "tau_p", "-", "what presses the beads on the front/back "
+                    "walls: tau_p (eq. 9's stress, F1) or column (no more than the Janssen "
+                    "load of the material above in the parcel's column, J1)", kind="str",
+                    choices=("tau_p", "column")))
 
-    def __init__(self, mu_w, depth, janssen_k=1.0):
+    def __init__(self, mu_w, depth, janssen_k=1.0, wall_stress="tau_p"):
         for key, val in (("walls.mu_w", mu_w), ("walls.janssen_k", janssen_k)):
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
                 raise ValueError(f"{key} = {val!r}; allowed: a number >= 0")
         if not (depth is not None and depth > 0):
             raise ValueError(f"side-wall friction needs the quasi-2D gap: geometry.depth = "
                              f"{depth!r}; allowed: > 0 (m), on a 2D mesh")
+        if wall_stress not in ("tau_p", "column"):
+            raise ValueError(f"walls.wall_stress = {wall_stress!r}; allowed: tau_p, column")
         self.mu_w, self.depth, self.janssen_k = float(mu_w), float(depth), float(janssen_k)
+        self.wall_stress = wall_stress
         self.active = self.mu_w > 0 and self.janssen_k > 0
 
     def deceleration(self, tau_p, eps_p, rho_p):
@@ -125,3 +147,61 @@ def lock_check(tau_p, rho_p, g, depth, mu_w, eps_max, eps_bed, janssen_k=1.0):
             f"(eq. F1), so such a bed hangs on the walls with nothing resting on it (eps_lock "
             f"= {e_lock:.4g}): a fed column locks and gives way in turns.  A softer stress "
             "law (a smaller stress.p_s) keeps eps_lock above the bed's packing")
+
+
+class ColumnLoad:
+    """sigma_J (J1) per parcel: the Janssen stress of the material above it in its column.
+
+    The channel x_range x y_range is cut into columns of width ~dx and bins of height ~dy;
+    each step the parcels' solid volume is summed per bin over all ranks (one Allreduce of
+    n_x n_y numbers), eps_p = volume / (dx dy D), and (J1) is integrated down every column
+    from sigma = 0 at the top, restarted at 0 below a bin the obstacle touches (`solid`, a
+    boolean (n_x, n_y) array, row 0 at the bottom).  A parcel's sigma_J is the linear
+    interpolation between its bin's top and bottom values."""
+
+    def __init__(self, x_range, y_range, dx, dy, depth, mu_w, janssen_k, rho_p, g,
+                 solid=None, comm=None):
+        (self.x0, x1), (self.y0, self.y1) = x_range, y_range
+        self.nx = max(1, int(round((x1 - self.x0) / dx)))
+        self.ny = max(1, int(round((self.y1 - self.y0) / dy)))
+        self.dx, self.dy = (x1 - self.x0) / self.nx, (self.y1 - self.y0) / self.ny
+        self.depth, self.rho_g = float(depth), float(rho_p * g)
+        self.lam = depth / (2.0 * mu_w * janssen_k)
+        self.solid = (np.zeros((self.nx, self.ny), bool) if solid is None
+                      else np.asarray(solid, bool).reshape(self.nx, self.ny))
+        self.comm = MPI.COMM_SELF if comm is None else comm
+        self.edges = np.zeros((self.nx, self.ny + 1))     # sigma at the bin edges, 0 = bottom
+
+    def bin_centres(self):
+        """(X, Y) of the bins' centres, (n_x, n_y) each (for the `solid` mask)."""
+        xc = self.x0 + (np.arange(self.nx) + 0.5) * self.dx
+        yc = self.y0 + (np.arange(self.ny) + 0.5) * self.dy
+        return np.meshgrid(xc, yc, indexing="ij")
+
+    def _index(self, x):
+        ix = np.clip(((x[:, 0] - self.x0) / self.dx).astype(int), 0, self.nx - 1)
+        t = np.clip((x[:, 1] - self.y0) / self.dy, 0.0, self.ny * (1.0 - 1e-12))
+        iy = t.astype(int)
+        return ix, iy, t - iy
+
+    def update(self, x, volume):
+        """The column loads from the parcels at x (owned, (N, 2)) of solid volume `volume`."""
+        ix, iy, _ = self._index(np.asarray(x, float))
+        vol = np.bincount(ix * self.ny + iy, weights=volume,
+                          minlength=self.nx * self.ny).astype(float)
+        total = np.empty_like(vol)
+        self.comm.Allreduce(vol, total, op=MPI.SUM)
+        eps = total.reshape(self.nx, self.ny) / (self.dx * self.dy * self.depth)
+        decay = math.exp(-self.dy / self.lam)
+        gain = self.rho_g * self.lam * (1.0 - decay)
+        s = np.zeros(self.nx)
+        self.edges[:, self.ny] = 0.0
+        for j in range(self.ny - 1, -1, -1):          # down from the top, bin by bin
+            s = np.where(self.solid[:, j], 0.0, s * decay + gain * eps[:, j])
+            self.edges[:, j] = s
+        return self.edges
+
+    def at(self, x):
+        """sigma_J at the points x ((N, 2)), Pa."""
+        ix, iy, f = self._index(np.asarray(x, float))
+        return self.edges[ix, iy] * (1.0 - f) + self.edges[ix, iy + 1] * f
