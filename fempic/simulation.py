@@ -196,16 +196,16 @@ class Simulation:
         if (self.friction is not None and self.friction.active
                 and self.friction.wall_stress == "column"):
             fr, h = self.friction, case.mesh.size
-            self.column_load = ColumnLoad(
-                (-geo.width / 2, geo.width / 2),
-                (-geo.outlet_height, geo.height + geo.feed_height), h, h, self.depth, fr.mu_w,
-                fr.janssen_k, par.density, -self.g_eff[1], comm=comm)
-            X, Y = self.column_load.bin_centres()
+            cl = ColumnLoad((-geo.width / 2, geo.width / 2),
+                            (-geo.outlet_height, geo.height + geo.feed_height), h, h,
+                            self.depth, fr.mu_w, fr.janssen_k, par.density, -self.g_eff[1],
+                            comm=comm)
             # a bin the obstacle touches: any of 5 x 5 points in it inside the obstacle
+            X, Y = cl.bin_centres()
             off = (np.arange(5) - 2) / 5.0
-            cl = self.column_load
-            self.column_load.solid = np.any([in_obstacle(case, X + a * cl.dx, Y + b * cl.dy)
-                                             for a in off for b in off], axis=0)
+            cl.solid = np.any([in_obstacle(case, X + a * cl.dx, Y + b * cl.dy)
+                               for a in off for b in off], axis=0)
+            self.column_load = cl
         # what the run reports about its own set-up (summary.json "notes")
         self.notes = []
         if (self.friction is not None and self.friction.active

@@ -116,7 +116,6 @@ def janssen_stress(rho_p, eps_p, g, depth, mu_w, janssen_k=1.0):
     return rho_p * eps_p * g * depth / (2.0 * mu_w * janssen_k)
 
 
-
 def locking_fraction(tau_p, rho_p, g, depth, mu_w, eps_max, janssen_k=1.0):
     """eps_lock: the volume fraction above which (F1) alone holds a bed at rest, with nothing
     resting on it: the root of tau_p(eps) = janssen_stress(rho_p, eps, g, D, mu_w, K) in

@@ -77,8 +77,8 @@ from fempic.study.effects import (EFFECTS, apply_effects, camera_sample, case_va
                                   split_effects)
 from fempic.study.fit import (Metric, Model, Points, bracket, data_error, delta_detail,
                               delta_of, interp_model, linear_fit, members_for, minimise_1d,
-                              model_minimum, nearest_line, noise_shape, profile_rows, profiles_of, response,
-                              s_sim_pooled, sample, slope, stderr_of)
+                              model_minimum, nearest_line, noise_shape, profile_rows,
+                              profiles_of, response, s_sim_pooled, sample, slope, stderr_of)
 from fempic.observe.measured import write_measured
 
 __all__ = ["apply_effects", "camera_sample", "compare", "diagnose", "diagnose_causes",
@@ -447,7 +447,10 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
                                                            members, sub)
         return _refine(n, results[n], case, pts, metric, runs_dir, how, max_runs, log, failed,
                        camera, members)
+
     def refine_all(order):
+        if not order:
+            return
         if MPI.COMM_WORLD.size == 1:    # serial: the candidates' runs side by side (threads)
             from concurrent.futures import ThreadPoolExecutor
             with ThreadPoolExecutor(max_workers=runs.workers_for(len(order))) as pool:

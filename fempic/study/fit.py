@@ -7,6 +7,7 @@ through a candidate's runs, a bounded 1-D minimum, and the fitted value's standa
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -150,7 +151,7 @@ def noise_shape(run_dirs, pts):
     (an empty bin) gets 1.  Returns w (over all points)."""
     rel = []
     for d in run_dirs:
-        rows = profile_rows_with_spread(Path(d))
+        rows = _rows_with_spread(Path(d))
         out = np.full(pts.v.shape, np.nan)
         for i, y in enumerate(pts.ys):
             sel = pts.line == i
@@ -161,7 +162,8 @@ def noise_shape(run_dirs, pts):
             if ok.sum() >= 2:
                 out[sel] = np.interp(pts.x[sel], x[ok], np.abs(sd[ok] / vy[ok]))
         rel.append(out ** 2)
-    with np.errstate(invalid="ignore"):
+    with warnings.catch_warnings():     # a point no run has a spread at stays NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
         r = np.sqrt(np.nanmean(rel, axis=0)) if rel else np.full(pts.v.shape, np.nan)
     if not np.isfinite(r).any():
         return np.ones_like(pts.v)
@@ -171,7 +173,7 @@ def noise_shape(run_dirs, pts):
     return np.where(np.isfinite(r), np.maximum(r, med) / med, 1.0)
 
 
-def profile_rows_with_spread(out):
+def _rows_with_spread(out):
     """profile_rows with each bin's vy_std (NaN where profiles.csv has none)."""
     from fempic.observe.measured import read_measured
     c = read_measured(out / "profiles.csv").columns
