@@ -160,7 +160,10 @@ for name in models:
             separation_area=(z.get("separation") or {}).get("area", float("nan")),
             delta=cmp["delta"], delta_lines={round(ln["y"] + Ho, 4): ln["delta"]
                                               for ln in cmp["lines"]},
-            wall_time_s=s["wall_time_s"], quasi_steady=s["quasi_steady"].get("reached"))
+            wall_time_s=s["wall_time_s"], quasi_steady=s["quasi_steady"].get("reached"),
+            notes=s.get("notes", []))
+        for note in s.get("notes", []):     # what the run says about its own set-up
+            print(f"note ({name}): {note}")
 # -
 
 # ## Against the DEM
