@@ -43,6 +43,11 @@ model).
 #   with them rough too (`--set frictional.no_slip=obstacle+walls`) the bed jams: the
 #   frictional pressure is the packing's phi, which does not fall where the bed arches over
 #   the slot (docs/models.md, "Known limitations").
+#
+# Both runs print a note: with the paper's p_s, eq. 9's stress of the fed band (eps_p 0.55:
+# 333 Pa) exceeds the 135 Pa at which the gap's walls carry a bed's weight, so the band can hang
+# on the walls (docs/paper-comparison.md). `--set walls.wall_stress=column` lets the walls
+# press with no more than each column's load instead.
 
 # +
 import argparse
