@@ -30,8 +30,7 @@ ROWS = {"none": {}, "p_s=10": {"p_s": 10.0}, "eps_cp=0.64": {"eps_cp": 0.64},
 TWO = {"side_wall_friction=0.3+piv_offset=0.002": ("side_wall_friction=0.3",
                                                    {"piv_offset": 0.002}),
        "p_s=10+piv_scale=0.9": ("p_s=10", {"piv_scale": 0.9})}
-TWO_NAMES = ["p_s", "eps_cp", "beta", "r_t", "side_wall_friction", "piv_scale", "piv_offset",
-             "piv_window"]
+TWO_NAMES = ["p_s", "eps_cp", "side_wall_friction", "piv_scale", "piv_offset", "piv_window"]
 
 
 def main(argv=None):

@@ -417,12 +417,13 @@ def test_two_hidden_effects_are_named_one_after_the_other(hidden):
     both (in either order), each within 3 stderr of its truth or the single-effect tests'
     tolerance (10 % for mu_w; for the offset a tenth of a 4 mm cell), then stops at "none";
     the second cause lowers the held-out Delta further, and with both set it is below the
-    single-effect test's 12 % (the runs' own noise at mu_w 0.3 is ~10 %).  Candidates: the
-    ones that move the flux level or the profile's shape (p_s, eps_cp, beta, r_t,
-    side_wall_friction) and the camera's three; the other four only cost runs here."""
+    single-effect test's 12 % (the runs' own noise at mu_w 0.3 is ~10 %).  Candidates: three
+    that move the flux level or the profile's shape (p_s, eps_cp, side_wall_friction) and the
+    camera's three.  The first step cannot fit (the second effect is still in the data), so
+    every one-sided candidate gets its other side's run (step 4): beta, r_t and the other four
+    would only cost runs here."""
     case, data, out = hidden
-    names = ["p_s", "eps_cp", "beta", "r_t", "side_wall_friction", "piv_scale", "piv_offset",
-             "piv_window"]
+    names = ["p_s", "eps_cp", "side_wall_friction", "piv_scale", "piv_offset", "piv_window"]
     rep = diagnosis.diagnose_causes(case, data["side_wall_friction=0.3+piv_offset=0.002"],
                                     out / "two", max_causes=3, names=names, refine=2,
                                     max_runs=2, runs_dir=out / "runs", log=lambda s: None,
