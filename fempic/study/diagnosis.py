@@ -612,6 +612,8 @@ def diagnose_causes(case, measured, out, max_causes=1, runs_dir=None, log=print,
     final value)."""
     if not isinstance(max_causes, int) or max_causes < 1:
         raise CaseError(f"--max-causes {max_causes!r}: must be a whole number >= 1")
+    if MPI.COMM_WORLD.rank != 0:
+        log = lambda s: None                # noqa: E731  (one rank reports)
     runs_dir = Path(runs_dir) if runs_dir is not None else Path(out) / "runs"
     camera, solver, free, steps = {}, {}, [], []
     named, state = {}, dict(base_dirs=None, runs=runs_dir, case=case)
