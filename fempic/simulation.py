@@ -61,13 +61,14 @@ from mpi4py import MPI
 
 from fempic.case import Case
 from fempic.errors import MassBalanceError
-from fempic.fem.geometry import TAGS, create_domain, in_obstacle
+from fempic.fem.geometry import TAGS, create_domain
 from fempic.fem.interpolation import Interpolator
 from fempic.fem.locate import CellGeometry, Locator
 from fempic.gas import GasSolver
 from fempic.health import SolverHealth
 from fempic.models.balance import JointBalance
 from fempic.models.wall_friction import ColumnLoad, lock_check
+from fempic.observe.observables import obstacle_mask
 from fempic.particles.feed import SiloFeed
 from fempic.particles.fill import Lattice
 from fempic.particles.migration import migrate
@@ -203,7 +204,7 @@ class Simulation:
             # a bin the obstacle touches: any of 5 x 5 points in it inside the obstacle
             X, Y = cl.bin_centres()
             off = (np.arange(5) - 2) / 5.0
-            cl.solid = np.any([in_obstacle(case, X + a * cl.dx, Y + b * cl.dy)
+            cl.solid = np.any([obstacle_mask(X + a * cl.dx, Y + b * cl.dy, case.obstacle)
                                for a in off for b in off], axis=0)
             self.column_load = cl
         # what the run reports about its own set-up (summary.json "notes")

@@ -97,19 +97,6 @@ def obstacle_perimeter(case: Case) -> float:
             "cube": 4 * o.size}[o.shape]
 
 
-def in_obstacle(case: Case, X, Y):
-    """True where the points (X, Y) (arrays, m; x = 0 on the channel's axis) lie in the
-    obstacle's cross-section (closed)."""
-    o = case.obstacle
-    X, Y = np.asarray(X, float), np.asarray(Y, float)
-    if o.shape == "none":
-        return np.zeros(np.broadcast(X, Y).shape, bool)
-    if o.shape == "cylinder":
-        return X ** 2 + (Y - o.center_y) ** 2 <= (o.size / 2) ** 2
-    half_h = o.thickness / 2 if o.shape == "plate" else o.size / 2
-    return (np.abs(X) <= o.size / 2) & (np.abs(Y - o.center_y) <= half_h)
-
-
 def fluid_area(case: Case) -> float:
     """Exact area of the fluid plane: width x (feed + channel + discharge) minus the obstacle."""
     g = case.geometry
