@@ -29,13 +29,19 @@ def nearest_line(ys, y):
     return y_sim
 
 
-def profile_rows(out):
-    """A run directory's profiles.csv as rows {y, x, vy, vx} (what camera_sample samples)."""
+def profile_rows(out, spread=False):
+    """A run directory's profiles.csv as rows {y, x, vy, vx} (what camera_sample samples);
+    with spread, each row also has the bin's vy_std (NaN where profiles.csv has none)."""
     from fempic.observe.measured import read_measured
     data = read_measured(out / "profiles.csv")
     c = data.columns
-    return [dict(y=float(c["y"][i]), x=float(c["x"][i]), vy=float(c["vy"][i]),
+    rows = [dict(y=float(c["y"][i]), x=float(c["x"][i]), vy=float(c["vy"][i]),
                  vx=float(c["vx"][i])) for i in range(c["y"].size)]
+    if spread:
+        sd = c.get("vy_std", np.full(c["y"].size, np.nan))
+        for r, v in zip(rows, sd):
+            r["vy_std"] = float(v)
+    return rows
 
 
 class Points:
@@ -151,11 +157,12 @@ def noise_shape(run_dirs, pts):
     (an empty bin) gets 1.  Returns w (over all points)."""
     rel = []
     for d in run_dirs:
-        rows = _rows_with_spread(Path(d))
+        rows = profile_rows(Path(d), spread=True)
+        ys = sorted({r["y"] for r in rows})
         out = np.full(pts.v.shape, np.nan)
         for i, y in enumerate(pts.ys):
             sel = pts.line == i
-            y_sim = nearest_line(sorted({r["y"] for r in rows}), y)
+            y_sim = nearest_line(ys, y)
             x, vy = obs.select_line(rows, y_sim)
             _, sd = obs.select_line(rows, y_sim, key="vy_std")
             ok = np.isfinite(vy) & np.isfinite(sd) & (vy != 0)
@@ -171,15 +178,6 @@ def noise_shape(run_dirs, pts):
     if not med > 0:
         return np.ones_like(pts.v)
     return np.where(np.isfinite(r), np.maximum(r, med) / med, 1.0)
-
-
-def _rows_with_spread(out):
-    """profile_rows with each bin's vy_std (NaN where profiles.csv has none)."""
-    from fempic.observe.measured import read_measured
-    c = read_measured(out / "profiles.csv").columns
-    sd = c.get("vy_std", np.full(c["y"].size, np.nan))
-    return [dict(y=float(c["y"][i]), x=float(c["x"][i]), vy=float(c["vy"][i]),
-                 vy_std=float(sd[i])) for i in range(c["y"].size)]
 
 
 def data_error(pts):
