@@ -192,11 +192,12 @@ class Simulation:
                              par.eps_feed, self.v_parcel, max(case.mesh.size, 2 * d), self.gdim,
                              np.random.default_rng(par.seed + 1))
         self.feed_comm = self._feed_group()
-        # the walls press with no more than each column's Janssen load (walls.wall_stress)
-        self.column_load = None
-        if (self.friction is not None and self.friction.active
-                and self.friction.wall_stress == "column"):
-            fr, h = self.friction, case.mesh.size
+        # what the run reports about its own set-up (summary.json "notes"), and the column
+        # load when the walls press with no more than it (walls.wall_stress = column)
+        self.notes, self.column_load = [], None
+        fr = self.friction
+        if fr is not None and fr.active and fr.wall_stress == "column":
+            h = case.mesh.size
             cl = ColumnLoad((-geo.width / 2, geo.width / 2),
                             (-geo.outlet_height, geo.height + geo.feed_height), h, h,
                             self.depth, fr.mu_w, fr.janssen_k, par.density, -self.g_eff[1],
@@ -207,12 +208,9 @@ class Simulation:
             cl.solid = np.any([obstacle_mask(X + a * cl.dx, Y + b * cl.dy, case.obstacle)
                                for a in off for b in off], axis=0)
             self.column_load = cl
-        # what the run reports about its own set-up (summary.json "notes")
-        self.notes = []
-        if (self.friction is not None and self.friction.active
-                and self.friction.wall_stress == "tau_p"):
-            msg = lock_check(self.stress.tau, par.density, G, self.depth, self.friction.mu_w,
-                             par.eps_cp, par.eps_feed, self.friction.janssen_k)
+        elif fr is not None and fr.active:
+            msg = lock_check(self.stress.tau, par.density, G, self.depth, fr.mu_w, par.eps_cp,
+                             par.eps_feed, fr.janssen_k)
             if msg:
                 self.notes.append(msg)
         self.phi = None
