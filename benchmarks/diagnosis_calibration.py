@@ -64,7 +64,8 @@ def main(argv=None):
     for i, ((name, q, eff), r) in enumerate(zip(sets, truths)):
         cols, meta = diagnosis.camera_sample(
             diagnosis.profile_rows(Path(r["run_dir"])), r["m_dot"], 0.02,
-            np.random.default_rng(5000 + i), camera=split_effects(eff)[1])
+            np.random.default_rng(5000 + i), camera=split_effects(eff)[1],
+            mass_flux_err=r["m_dot_err"])
         rep = diagnosis.diagnose(case, MeasuredData(meta=meta, columns=cols),
                                  args.out / "diag" / f"{i:03d}", refine=2, max_runs=2,
                                  runs_dir=args.out / "runs", log=lambda s: None)

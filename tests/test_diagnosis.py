@@ -1,5 +1,6 @@
 """Synthetic measurements, the comparison and the diagnosis (fempic.study.diagnosis, fempic.study.effects):
 the pieces on profiles with known values, and hidden effects found end to end."""
+import math
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +52,11 @@ def test_camera_sample_noise_has_the_requested_size():
     assert np.std(rel) == pytest.approx(0.05, rel=0.05)
     assert np.allclose(cols["vy_err"], 0.05 * 0.15)
     assert meta["mass_flux_err"] == pytest.approx(0.05 * 261.0)
+    # the run's own batch error of m_dot and the weighing's are independent: they add in
+    # quadrature (13.05 and 20 -> 23.88)
+    _, meta = diagnosis.camera_sample(rows, 261.0, 0.05, np.random.default_rng(3),
+                                      mass_flux_err=20.0)
+    assert meta["mass_flux_err"] == pytest.approx(math.hypot(0.05 * 261.0, 20.0), rel=1e-12)
 
 
 def test_effects_map_to_case_keys_and_unknown_ones_are_refused():
@@ -321,12 +327,14 @@ def hidden(tmp_path_factory):
     for (name, eff), r in zip(HIDDEN.items(), runs):
         rows = diagnosis.profile_rows(Path(r["run_dir"]))
         cols, meta = diagnosis.camera_sample(rows, r["m_dot"], 0.02, np.random.default_rng(5),
-                                             camera=split_effects(eff)[1])
+                                             camera=split_effects(eff)[1],
+                                             mass_flux_err=r["m_dot_err"])
         data[name] = MeasuredData(meta=meta, columns=cols)
         if name == "side_wall_friction=0.3":
             cols, meta = diagnosis.camera_sample(rows, r["m_dot"], 0.02,
                                                  np.random.default_rng(6),
-                                                 camera={"piv_offset": 0.002})
+                                                 camera={"piv_offset": 0.002},
+                                                 mass_flux_err=r["m_dot_err"])
             data["side_wall_friction=0.3+piv_offset=0.002"] = MeasuredData(meta=meta,
                                                                            columns=cols)
     return case, data, out
@@ -460,7 +468,8 @@ def test_the_models_discretisation_error_is_not_a_cause(hidden, tmp_path):
     reps = {}
     for n, r in zip(sets, runs):
         cols, meta = diagnosis.camera_sample(diagnosis.profile_rows(Path(r["run_dir"])),
-                                             r["m_dot"], 0.02, np.random.default_rng(9))
+                                             r["m_dot"], 0.02, np.random.default_rng(9),
+                                             mass_flux_err=r["m_dot_err"])
         reps[n] = diagnosis.diagnose(case, MeasuredData(meta=meta, columns=cols),
                                      tmp_path / f"d_{n}", refine=2, max_runs=2,
                                      runs_dir=out / "runs", log=lambda s: None,

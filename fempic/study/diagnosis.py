@@ -122,7 +122,8 @@ def synthesize_cmd(args):
         summary = _run(case, Path(tmp))
         if MPI.COMM_WORLD.rank == 0:
             cols, meta = camera_sample(profile_rows(Path(tmp)), summary["mass_flux"], args.noise,
-                                       np.random.default_rng(args.seed), camera=camera)
+                                       np.random.default_rng(args.seed), camera=camera,
+                                       mass_flux_err=summary["mass_flux_err"])
             meta["effects"] = ",".join(f"{k}={v}" for k, v in args.effects.items()) or "none"
             write_measured(args.output, cols, meta)
     return 0

@@ -36,6 +36,7 @@ bins with no parcels (inside the obstacle) are left out of the window mean.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Mapping
 
@@ -212,13 +213,19 @@ def camera_view(x_sim, v_sim, x, scale=1.0, offset=0.0, window=0.0, n_sub=41):
     return scale * mean
 
 
-def camera_sample(rows, mass_flux, noise, rng, camera=None):
+def camera_sample(rows, mass_flux, noise, rng, camera=None, mass_flux_err=0.0):
     """Measured-data columns and metadata from profile rows, seen through the camera effects
     `camera` ({piv_scale, piv_offset, piv_window}: eq. M1) and with relative Gaussian noise.
 
     Each bin's vy becomes vy (1 + noise N(0,1)) and carries vy_err = noise |vy|; m_dot the same
     (the scale does not touch m_dot: the outflow is weighed).  Bins the camera saw no parcels in
     (NaN) are left out, as PIVlab leaves out empty windows.
+
+    `mass_flux_err` is the run's own error of its window mean m_dot (summary.json's
+    mass_flux_err, batch means): the run's m_dot already differs from its flow's mean by that
+    much, as a weighing over a finite window does, so the data's error is the two together,
+    sqrt((noise m_dot)^2 + mass_flux_err^2).  Without it a run with a flux burst gives data
+    whose m_dot pins a level the flow does not have.
     """
     camera = dict(camera or {})
     if camera:
@@ -242,6 +249,7 @@ def camera_sample(rows, mass_flux, noise, rng, camera=None):
     vx_n = vx + noise * np.abs(vy) * rng.standard_normal(vx.size)
     m = mass_flux * (1.0 + noise * rng.standard_normal())
     cols = {"y": y, "x": x, "vy": vy_n, "vy_err": noise * np.abs(vy), "vx": vx_n}
-    meta = {"mass_flux": float(m), "mass_flux_err": float(noise * abs(mass_flux)),
+    m_err = math.hypot(noise * abs(mass_flux), float(mass_flux_err or 0.0))
+    meta = {"mass_flux": float(m), "mass_flux_err": float(m_err),
             "source": "fempic synthesize"}
     return cols, meta
