@@ -201,7 +201,7 @@ class Simulation:
             cl = ColumnLoad((-geo.width / 2, geo.width / 2),
                             (-geo.outlet_height, geo.height + geo.feed_height), h, h,
                             self.depth, fr.mu_w, fr.janssen_k, par.density, -self.g_eff[1],
-                            comm=comm)
+                            comm=comm, eps_contact=fr.eps_contact)
             # a bin the obstacle touches: any of 5 x 5 points in it inside the obstacle
             X, Y = cl.bin_centres()
             off = (np.arange(5) - 2) / 5.0

@@ -77,7 +77,7 @@ def test_model_coefficients():
     assert c.walls.mu_w == 0.3 and c.walls.coeffs["mu_w"] == 0.3
     assert load_case(None).walls.coeffs == {"r_n": 0.9, "r_t": 0.99, "mu_w": 0.0,
                                             "janssen_k": 1.0,   # friction off by default
-                                            "wall_stress": "tau_p"}
+                                            "wall_stress": "tau_p", "eps_contact": 0.45}
     # without tau_D the relaxation model estimates it: it is absent, and reads as None
     relax = load_case(SMALL, ["damping.model=relaxation"]).damping
     assert relax.coeffs == {"e": 0.9} and relax.tau_D is None

@@ -113,6 +113,40 @@ def test_the_column_load_is_janssens_and_the_obstacle_carries_what_rests_on_it()
     assert np.max(np.abs(mid - t_inf * (1 - np.exp(-(0.2 - ym) / lam)))) < 0.02 * t_inf
 
 
+def test_a_band_over_a_void_rests_on_nothing_and_the_walls_do_not_hold_it():
+    """(J2): a dense band (eps_p 0.55, 0.1 < y < 0.2 m) has a column load only where it rests on
+    something.  Three 10 mm columns of 2 mm bins, D = 6 mm, mu_w = 0.3, eps_contact 0.45: over
+    a void (column 0) and over a loose layer at 0.3 that rests on the floor (column 2) the
+    band is not supported: its load is 0 everywhere, as is the loose layer's; on the obstacle
+    (a solid bin at 0.098 < y < 0.1, column 1) it is Janssen's closed form from the band's
+    top, tau_inf (1 - exp(-(0.2 - y) / lambda)), to round-off (1e-9, as in the test above).
+    The same columns filled to the floor at 0.55 carry the closed form in all three."""
+    D, mu_w, rho_p = 0.006, 0.3, 2500.0
+    solid = np.zeros((3, 100), bool)
+    solid[1, 49] = True
+    cl = ColumnLoad((-0.015, 0.015), (0.0, 0.2), 0.01, 0.002, D, mu_w, 1.0, rho_p, G, solid,
+                    eps_contact=0.45)
+    X, Y = cl.bin_centres()                             # one point per bin, at its centre
+    x = np.c_[X.ravel(), Y.ravel()]
+    band = Y.ravel() > 0.1
+    eps = np.where(band, 0.55, 0.0)
+    eps[(np.abs(X.ravel() - 0.01) < 1e-9) & ~band] = 0.3     # column 2's loose layer
+    eps[solid.ravel()] = 0.0
+    vol = eps * cl.dx * cl.dy * D
+    cl.update(x, vol)
+    lam, t_inf = D / (2 * mu_w), janssen_stress(rho_p, 0.55, G, D, mu_w)
+    y = np.linspace(0.0, 0.2, 101)
+    assert not cl.edges[0].any() and not cl.edges[2].any()
+    on_plate = np.where(y >= 0.1 - 1e-12, t_inf * (1 - np.exp(-(0.2 - y) / lam)), 0.0)
+    assert cl.edges[1] == pytest.approx(on_plate, rel=1e-9, abs=1e-9)
+    full = np.full_like(eps, 0.55)
+    full[solid.ravel()] = 0.0
+    cl.update(x, full * cl.dx * cl.dy * D)
+    free = t_inf * (1 - np.exp(-(0.2 - y) / lam))
+    assert cl.edges[0] == pytest.approx(free, rel=1e-9)
+    assert cl.edges[2] == pytest.approx(free, rel=1e-9)
+
+
 def test_side_wall_friction_is_a_quasi_2d_model():
     with pytest.raises(CaseError, match="walls.mu_w"):
         load_case("demos/cases/cylinder_small.toml", ["walls.mu_w=0.3", "geometry.dim=3"])

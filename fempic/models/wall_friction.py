@@ -39,6 +39,22 @@ restarted at 0 under the obstacle (it carries what rests on it).  With it the wa
 per unit volume, 2 mu_w K tau_w / D <= rho_p eps_p g - d(sigma_J)/d(depth), never exceeds the
 weight of the bed it acts on: nothing locks.  "tau_p" (the default) is (F1) as above.
 
+(J1) is a column's balance only where the column is supported: its vertical stress at the
+bottom of a dense band is the reaction of what the band rests on.  A band over a void (or
+over material too loose to have a contact network) has a free bottom, where that stress is 0,
+and no distribution of sigma >= 0 then lets the walls hold it: it falls, and while it falls
+nothing compresses it against the walls.  So a bin is *dense* where its eps_p (the mean of
+the bin and its two vertical neighbours, to keep one bin's sampling noise from cutting a
+column) is at least ``walls.eps_contact``, and *supported* where it is dense and rests on
+the bottom of the channel, on the obstacle or on a supported bin:
+
+    sigma_J = (J1) integrated down through the dense bins, restarted at 0 below a loose bin or
+              the obstacle,   where the bin is supported;   0 elsewhere.            (J2)
+
+Without (J2) a dense band over a void still gets its saturated Janssen load and hangs on the
+walls: the parcel-per-bead DEM case then drains in slugs (a quarter-bead parcel size more so),
+which no real bed does.
+
 Coulomb friction is rate independent and can hold a parcel still.  It is integrated over the
 step exactly for a_w frozen (dv/dt = -a_w v / |v|), together with the implicit drag factor
 1 / (1 + D_p dt) that the packing correction also carries (fempic.models.stress):
@@ -80,9 +96,13 @@ class SideWallFriction:
         Coefficient("wall_stress", "tau_p", "-", "what presses the beads on the front/back "
                     "walls: tau_p (eq. 9's stress, F1) or column (no more than the Janssen "
                     "load of the material above in the parcel's column, J1)", kind="str",
-                    choices=("tau_p", "column")))
+                    choices=("tau_p", "column")),
+        Coefficient("eps_contact", 0.45, "-", "with wall_stress = column: the volume fraction "
+                    "below which a column's bin has no contact network, carries no load and "
+                    "supports nothing above it (J2); below the loosest flowing bed of beads "
+                    "(~0.5-0.55) by a margin for the bins' sampling noise", lo=0.0, hi=1.0))
 
-    def __init__(self, mu_w, depth, janssen_k=1.0, wall_stress="tau_p"):
+    def __init__(self, mu_w, depth, janssen_k=1.0, wall_stress="tau_p", eps_contact=0.45):
         for key, val in (("walls.mu_w", mu_w), ("walls.janssen_k", janssen_k)):
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
                 raise ValueError(f"{key} = {val!r}; allowed: a number >= 0")
@@ -92,7 +112,9 @@ class SideWallFriction:
         if wall_stress not in ("tau_p", "column"):
             raise ValueError(f"walls.wall_stress = {wall_stress!r}; allowed: tau_p, column")
         self.mu_w, self.depth, self.janssen_k = float(mu_w), float(depth), float(janssen_k)
-        self.wall_stress = wall_stress
+        if not (isinstance(eps_contact, (int, float)) and 0.0 <= eps_contact < 1.0):
+            raise ValueError(f"walls.eps_contact = {eps_contact!r}; allowed: 0 <= value < 1")
+        self.wall_stress, self.eps_contact = wall_stress, float(eps_contact)
         self.active = self.mu_w > 0 and self.janssen_k > 0
 
     def deceleration(self, tau_p, eps_p, rho_p):
@@ -155,11 +177,12 @@ class ColumnLoad:
     each step the parcels' solid volume is summed per bin over all ranks (one Allreduce of
     n_x n_y numbers), eps_p = volume / (dx dy D), and (J1) is integrated down every column
     from sigma = 0 at the top, restarted at 0 below a bin the obstacle touches (`solid`, a
-    boolean (n_x, n_y) array, row 0 at the bottom).  A parcel's sigma_J is the linear
+    boolean (n_x, n_y) array, row 0 at the bottom) and below a loose bin, and kept only in the
+    supported bins (J2, `eps_contact`; 0 keeps every bin).  A parcel's sigma_J is the linear
     interpolation between its bin's top and bottom values."""
 
     def __init__(self, x_range, y_range, dx, dy, depth, mu_w, janssen_k, rho_p, g,
-                 solid=None, comm=None):
+                 solid=None, comm=None, eps_contact=0.0):
         (self.x0, x1), (self.y0, self.y1) = x_range, y_range
         self.nx = max(1, int(round((x1 - self.x0) / dx)))
         self.ny = max(1, int(round((self.y1 - self.y0) / dy)))
@@ -169,7 +192,9 @@ class ColumnLoad:
         self.solid = (np.zeros((self.nx, self.ny), bool) if solid is None
                       else np.asarray(solid, bool).reshape(self.nx, self.ny))
         self.comm = MPI.COMM_SELF if comm is None else comm
+        self.eps_contact = float(eps_contact)
         self.edges = np.zeros((self.nx, self.ny + 1))     # sigma at the bin edges, 0 = bottom
+        self.supported = np.ones((self.nx, self.ny), bool)
 
     def bin_centres(self):
         """(X, Y) of the bins' centres, (n_x, n_y) each (for the `solid` mask)."""
@@ -193,11 +218,24 @@ class ColumnLoad:
         eps = total.reshape(self.nx, self.ny) / (self.dx * self.dy * self.depth)
         decay = math.exp(-self.dy / self.lam)
         gain = self.rho_g * self.lam * (1.0 - decay)
+        # (J2): dense bins (a 3-bin vertical mean of eps_p at least eps_contact), and the
+        # supported ones: dense, resting on the bottom, the obstacle or a supported bin
+        # (a solid neighbour, the obstacle, counts as the bin itself: it is no void)
+        pad = np.pad(eps, ((0, 0), (1, 1)), mode="edge")
+        pad_s = np.pad(self.solid, ((0, 0), (1, 1)), mode="constant")
+        lo = np.where(pad_s[:, :-2], eps, pad[:, :-2])
+        hi = np.where(pad_s[:, 2:], eps, pad[:, 2:])
+        dense = ((lo + eps + hi) / 3.0 >= self.eps_contact) & ~self.solid
+        sup = self.supported
+        below = np.ones(self.nx, bool)
+        for j in range(self.ny):                      # up from the bottom
+            sup[:, j] = dense[:, j] & below
+            below = sup[:, j] | self.solid[:, j]
         s = np.zeros(self.nx)
         self.edges[:, self.ny] = 0.0
         for j in range(self.ny - 1, -1, -1):          # down from the top, bin by bin
-            s = np.where(self.solid[:, j], 0.0, s * decay + gain * eps[:, j])
-            self.edges[:, j] = s
+            s = np.where(dense[:, j], s * decay + gain * eps[:, j], 0.0)
+            self.edges[:, j] = np.where(sup[:, j], s, 0.0)
         return self.edges
 
     def at(self, x):
