@@ -141,6 +141,30 @@ def test_linear_fit_recovers_the_step_of_a_linear_response():
         assert metric.chi2(model) == pytest.approx(0.0, abs=1e-18)
 
 
+def test_the_chance_in_chi2_from_the_models_own_noise():
+    """fit.chi2_noise_var against Monte Carlo: 40 points, P = C^-1 of a diagonal-plus-level
+    covariance, model noise S (a third of C's diagonal plus the level mode), a fixed miss r0.
+    Over 20000 draws e ~ N(0, S) the variance of (r0 + e)' P (r0 + e) is the closed form
+    4 r0'PSPr0 + 2 tr((PS)^2); the estimate from an observed miss r0 + e is unbiased: its
+    mean over the draws is the same.  The sample variance of 20000 draws has a relative error
+    of ~sqrt(2 / 20000) (1 %) for Gaussian data and a few % for chi^2's skew: 5 %."""
+    rng = np.random.default_rng(11)
+    n = 40
+    v = 0.1 + rng.random(n)
+    d_data, d_sim, g = (0.02 * v) ** 2, (0.012 * v) ** 2, 0.01 * v
+    C = np.diag(d_data + d_sim) + np.outer(g, g)
+    S = np.diag(d_sim) + np.outer(g, g)
+    P = np.linalg.inv(C)
+    r0 = 0.05 * v * rng.standard_normal(n)
+    e = rng.multivariate_normal(np.zeros(n), S, size=20000)
+    r = r0 + e
+    chi2 = np.einsum("ki,ij,kj->k", r, P, r)
+    exact = fit.chi2_noise_var(P, S, r0, observed=False)
+    assert np.var(chi2) == pytest.approx(exact, rel=0.05)
+    est = np.mean([fit.chi2_noise_var(P, S, ri) for ri in r[:2000]])
+    assert est == pytest.approx(exact, rel=0.05)
+
+
 def test_chi2_counts_the_flux_level_as_one_correlated_mode():
     """chi^2 = r' C^-1 r with C = D + g g' (Sherman-Morrison), against the dense inverse; and
     what the level mode is for: a model 1 % off everywhere, m_dot included, is about 1 sigma off

@@ -152,6 +152,7 @@ def compare_cmd(args):
 
 CAUSE_P = 0.01                  # a cause must beat chance at this level over all candidates
 CONFOUND_CHI2 = 3.841           # scipy.stats.chi2.ppf(0.95, 1): indistinguishable from the best
+CONFOUND_Z = 1.645              # ... or within this many of the runs' chance in chi^2 (one-sided 95 %)
 MAX_MEMBERS = 8                 # the largest seed ensemble `--ensemble auto` makes of a model
 MAX_WINDOW = 4                  # the longest sample window `--window auto` makes, x the case's
 
@@ -535,6 +536,8 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         s_u = math.sqrt(birge) * sj
         adjust[f["name"]] = dict(value=e.from_u(u), u=u, move_u=u - f["u"], stderr_u=s_u,
                                  stderr=e.from_u(u) * s_u if e.log else s_u)
+    # two candidates' chi^2 differ by chance through their runs' own noise as well
+    sd = {n: metric.chi2_sd(results[n]["model"]) for n in ranked}
     cand_out = []
     for rank, n in enumerate(ranked, 1):
         r, e = results[n], EFFECTS[n]
@@ -544,13 +547,14 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
             name=n, kind=e.kind, key=e.key, fitted={n: dict(value=r["value"], stderr=se)},
             delta_after=delta_of(r["model"], pts, np.ones_like(pts.fit)),
             held_out_delta_after=delta_of(r["model"], pts, ~pts.fit) if (~pts.fit).any() else None,
-            chi2=r["chi2"], score=r["chi2"] / dof, rank=rank, refined=r["refined"],
+            chi2=r["chi2"], chi2_sd=sd[n], score=r["chi2"] / dof, rank=rank,
+            refined=r["refined"],
             at_bound=bool(min(abs(r["value"] - e.lo), abs(r["value"] - e.hi))
                           <= 1e-6 * (e.hi - e.lo)),
             runs=r["runs"], mass_flux=r["model"].m_dot))
     confounded = [] if cause == "none" else [
         n for n in ranked if n != cause and (results[n]["chi2"] - results[cause]["chi2"]) / birge
-        < CONFOUND_CHI2]
+        < CONFOUND_CHI2 + CONFOUND_Z * math.hypot(sd[n], sd[cause]) / birge]
     after = results[cause]["model"] if cause != "none" else base
     gain = _gain(base, after, pts)
     rep = dict(
@@ -577,7 +581,8 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         data=dict(lines=pts.ys, held_out_lines=pts.held_ys, n_fit=n_fit,
                   m_dot_measured=pts.m_dot, m_dot_in_fit=pts.m_fit, hold_out_rule=pts.rule,
                   held_out_gap=pts.gap, correlation_length=correlation_length(case)),
-        thresholds=dict(cause_chi2=cause_chi2, cause_p=CAUSE_P, confound_chi2=CONFOUND_CHI2))
+        thresholds=dict(cause_chi2=cause_chi2, cause_p=CAUSE_P, confound_chi2=CONFOUND_CHI2,
+                        confound_z=CONFOUND_Z))
     rep["_models"] = dict(base=base, after=after, pts=pts)      # for the plots; not written
     rep["adjusted"] = adjust
     rep["_next_base"], rep["_direction"] = next_base, direction      # for diagnose_causes
@@ -918,7 +923,8 @@ def report_md(rep, case_path):
                       "lie outside it, or be a candidate that was not tried."]
         if rep["confounded_with"]:
             lines += ["", "Not distinguishable from it on this data (chi^2 within "
-                      f"{CONFOUND_CHI2}): {', '.join(rep['confounded_with'])}."]
+                      f"{CONFOUND_CHI2} and {CONFOUND_Z} times the chance difference its runs' "
+                      f"noise gives): {', '.join(rep['confounded_with'])}."]
     nan = float("nan")
     hb, ha = g.get("held_out_delta_before", nan), g.get("held_out_delta_after", nan)
     lines += ["", "| | Delta (eq. 13), all points | held-out |", "|---|---|---|",

@@ -15,7 +15,7 @@ import numpy as np
 from fempic.observe import observables as obs
 from fempic.study.effects import EFFECTS, camera_view
 
-__all__ = ["Metric", "Model", "Points", "bracket", "delta_detail", "delta_of", "interp_model",
+__all__ = ["Metric", "Model", "Points", "bracket", "chi2_noise_var", "delta_detail", "delta_of", "interp_model",
            "linear_fit", "minimise_1d", "model_minimum", "nearest_line", "noise_shape",
            "profile_rows", "profiles_of", "response", "sample", "slope", "stderr_of"]
 
@@ -225,11 +225,14 @@ class Metric:
         self.m_on = mask is None and pts.m_fit
         v = pts.v[self.mask]
         s_i = np.broadcast_to(np.asarray(s_sim, float), pts.v.shape)[self.mask]
-        d = pts.err[self.mask] ** 2 + (s_i * v) ** 2
+        d_sim = (s_i * v) ** 2
+        d = pts.err[self.mask] ** 2 + d_sim
         g = s_level * v
         if self.m_on:
-            d = np.append(d, pts.m_dot_err ** 2 + (s_sim_m * pts.m_dot) ** 2)
+            d_sim = np.append(d_sim, (s_sim_m * pts.m_dot) ** 2)
+            d = np.append(d, pts.m_dot_err ** 2 + d_sim[-1])
             g = np.append(g, s_level * pts.m_dot)
+        self.d_sim = d_sim
         # a floor, so that noise-free data and an identical re-seed cannot divide by zero
         d = np.maximum(d, 1e-12 * (np.append(v, pts.m_dot) if self.m_on else v) ** 2 + 1e-300)
         self.d, self.g = d, g
@@ -281,6 +284,36 @@ class Metric:
     def chi2(self, model):
         r = self.vec(model)
         return self.dot(r, r)
+
+    def chi2_sd(self, model):
+        """The standard deviation of chi2(model) that the model's own run noise gives
+        (`chi2_noise_var` with P = C^-1, projected off the free directions, S the simulation's
+        part of C: diag((s_sim_i v_i)^2, (s_sim_m m_dot)^2) + g g', and r = vec(model), the
+        observed miss).  Two candidates' chi^2 differ by chance by about sqrt(sd_a^2 + sd_b^2)
+        (their runs' noise; the base run they share is counted in both, which errs on the
+        large side)."""
+        C = np.diag(self.d) + np.outer(self.g, self.g)
+        S = np.diag(self.d_sim) + np.outer(self.g, self.g)
+        P = np.linalg.inv(C)
+        if self.free:
+            J = np.array(self.free).T
+            CJ = P @ J
+            P = P - CJ @ np.linalg.pinv(J.T @ CJ) @ CJ.T
+        return math.sqrt(chi2_noise_var(P, S, np.nan_to_num(self.vec(model))))
+
+
+def chi2_noise_var(P, S, r, observed=True):
+    """Var of chi^2 = (r0 + e)' P (r0 + e) over the model noise e ~ N(0, S):
+
+        Var = 4 r0' P S P r0 + 2 tr((P S)^2)          (observed=False: r is r0)
+
+    With observed=True r is one draw r0 + e, whose E[r' P S P r] = r0' P S P r0 + tr((P S)^2),
+    so 4 r' P S P r - 2 tr((P S)^2) is the unbiased estimate, floored at the noise's own
+    2 tr((P S)^2)."""
+    PS = P @ S
+    t = 2.0 * float(np.trace(PS @ PS))
+    q = 4.0 * float(r @ PS @ P @ r)
+    return max(q - t, t) if observed else q + t
 
 
 def delta_detail(model, pts, mask, floor=0.05):
