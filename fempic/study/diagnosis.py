@@ -50,7 +50,8 @@ The diagnosis, step by step (``diagnose``):
    1 % level of the best of N one-parameter fits, Bonferroni) and lowers the held-out lines'
    Delta (cross-validation; ``rejected`` names a candidate that failed only this), else the
    cause is "none";
-   candidates within chi2.ppf(0.95, 1) = 3.84 of the best are ``confounded_with`` it.
+   candidates within chi2.ppf(0.95, 1) = 3.84 of the best, plus 1.645 times the chance
+   difference their runs' own noise gives (`fit.chi2_noise_var`), are ``confounded_with`` it.
 6. stderr of the fitted value (`fit.stderr_of`): from the local slope of the profile in q, and the
    shift one run's own noise would cause, at the base and at the cause's fitted value (its
    best run re-seeded).
@@ -152,7 +153,7 @@ def compare_cmd(args):
 
 CAUSE_P = 0.01                  # a cause must beat chance at this level over all candidates
 CONFOUND_CHI2 = 3.841           # scipy.stats.chi2.ppf(0.95, 1): indistinguishable from the best
-CONFOUND_Z = 1.645              # ... or within this many of the runs' chance in chi^2 (one-sided 95 %)
+CONFOUND_Z = 1.645              # or within this many chi2_sd (runs' chance), one-sided 95 %
 MAX_MEMBERS = 8                 # the largest seed ensemble `--ensemble auto` makes of a model
 MAX_WINDOW = 4                  # the longest sample window `--window auto` makes, x the case's
 

@@ -15,9 +15,10 @@ import numpy as np
 from fempic.observe import observables as obs
 from fempic.study.effects import EFFECTS, camera_view
 
-__all__ = ["Metric", "Model", "Points", "bracket", "chi2_noise_var", "delta_detail", "delta_of", "interp_model",
-           "linear_fit", "minimise_1d", "model_minimum", "nearest_line", "noise_shape",
-           "profile_rows", "profiles_of", "response", "sample", "slope", "stderr_of"]
+__all__ = ["Metric", "Model", "Points", "bracket", "chi2_noise_var", "delta_detail", "delta_of",
+           "interp_model", "linear_fit", "minimise_1d", "model_minimum", "nearest_line",
+           "noise_shape", "profile_rows", "profiles_of", "response", "sample", "slope",
+           "stderr_of"]
 
 
 def nearest_line(ys, y):
