@@ -50,8 +50,9 @@ The diagnosis, step by step (``diagnose``):
    1 % level of the best of N one-parameter fits, Bonferroni) and lowers the held-out lines'
    Delta (cross-validation; ``rejected`` names a candidate that failed only this), else the
    cause is "none";
-   candidates within chi2.ppf(0.95, 1) = 3.84 of the best, plus 1.645 times the chance
-   difference their runs' own noise gives (`fit.chi2_noise_var`), are ``confounded_with`` it.
+   candidates that would pass as the cause themselves and lie within chi2.ppf(0.95, 1) =
+   3.84 of the best, plus 1.645 times the chance difference their runs' own noise gives
+   (`fit.chi2_noise_var`), are ``confounded_with`` it.
 6. stderr of the fitted value (`fit.stderr_of`): from the local slope of the profile in q, and the
    shift one run's own noise would cause, at the base and at the cause's fitted value (its
    best run re-seeded).
@@ -553,8 +554,11 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
             at_bound=bool(min(abs(r["value"] - e.lo), abs(r["value"] - e.hi))
                           <= 1e-6 * (e.hi - e.lo)),
             runs=r["runs"], mass_flux=r["model"].m_dot))
+    # confounded: another candidate that would pass as the cause itself, and whose chi^2 its
+    # and the cause's runs could have swapped by chance
     confounded = [] if cause == "none" else [
-        n for n in ranked if n != cause and (results[n]["chi2"] - results[cause]["chi2"]) / birge
+        n for n in ranked if n != cause and (chi2_0 - results[n]["chi2"]) / birge > cause_chi2
+        and (results[n]["chi2"] - results[cause]["chi2"]) / birge
         < CONFOUND_CHI2 + CONFOUND_Z * math.hypot(sd[n], sd[cause]) / birge]
     after = results[cause]["model"] if cause != "none" else base
     gain = _gain(base, after, pts)
