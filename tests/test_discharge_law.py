@@ -14,8 +14,8 @@ measures a and b on the reduced case (no obstacle, the Table 3 model as shipped)
 runs: fill heights H_tot = height + feed + outlet sections of 0.07 and 0.17 m at W = 8 mm, and
 W = 8 and 16 mm at H_tot = 0.07 m.
 
-Measured here (0.4 s runs, last 0.1 s averaged): m_dot 258.7, 443.9 kg/(m^2 s) at H_tot 0.07,
-0.17 m (b = 0.61) and 560.5 at W = 16 mm (a = 1.12); the longer sweeps of
+Measured here (0.4 s runs, last 0.1 s averaged): m_dot 258.7, 443.6 kg/(m^2 s) at H_tot 0.07,
+0.17 m (b = 0.61) and 561.2 at W = 16 mm (a = 1.12); the longer sweeps of
 docs/paper-comparison.md ("The discharge law"): 260.1, 353.3, 521.8 at H_tot 0.07, 0.12, 0.22 m
 (b = 0.57-0.61) and 193.4, 353.3, 749.2 at W 4, 8, 16 mm and H_tot 0.12 m (a = 0.98).
 Tolerances: a = 1 +- 0.2 and b = 1/2 +- 0.2.  The model's bed is not an incompressible liquid:
@@ -49,6 +49,14 @@ def discharge(tmp_path_factory):
             "base_mu": {"walls.mu_w": MU_W}, "tall_mu": {"walls.mu_w": MU_W,
                                                         "geometry.height": 0.15}}
     cases = {k: apply_overrides(base, v) for k, v in runs.items()}
+    # the mu(I) bed with the side-wall friction: 0.8 s runs, the last 0.6 s averaged (its flux
+    # settles by ~0.2 s and then swings by ~10 % over 0.1 s windows)
+    granular = apply_overrides(base, {"frictional.model": "mu_i", "packing.eps_sub": 0.8,
+                                      "walls.mu_w": MU_W, "time.end": 0.8,
+                                      "time.sample_window": 0.6})
+    for k, v in {"base_mui": {}, "tall_mui": {"geometry.height": 0.15},
+                 "wide_mui": {"outlet.width": 0.016}}.items():
+        cases[k] = apply_overrides(granular, v)
     res = run_many([(c, out / k) for k, c in cases.items()], log=lambda s: None)
     return {k: (cases[k], r) for k, r in zip(cases, res)}
 
@@ -99,3 +107,27 @@ def test_side_wall_friction_makes_the_discharge_granular(discharge):
     assert b < 0.4
     assert b < b_free - 0.2
     assert r0["m_dot"] < 0.7 * f0["m_dot"]       # the walls hold part of the weight back
+
+
+def test_the_granular_rheology_with_side_wall_friction_discharges_by_beverloos_law(discharge):
+    """With the mu(I) rheology (frictional.model = mu_i, Jop et al.'s glass-bead coefficients)
+    and the front/back walls' friction (walls.mu_w = 0.3), the bed discharges as beads do:
+    Beverloo's m_dot ~ W^a H^b with a = 3/2 and b = 0 (the issue's goal: a = 1.5 +- 0.15,
+    |b| < 0.1).  The same three cases as the frictionless bed's (H_tot 0.07 and 0.17 m at
+    W = 8 mm, W = 8 and 16 mm at H_tot 0.07 m), 0.8 s each, the last 0.6 s averaged.
+    Measured over three particle seeds (1, 2, 3): a = 1.509, 1.607, 1.551, b = 0.027, -0.071,
+    -0.030 (m_dot 32.3-32.6, 30.6-33.1 and 92.0-99.3); the test runs seed 1.  Tolerances: the
+    issue's.  Seed 1 lies 2.8 seed-spreads (sd 0.05) inside the band in a and 1.5 in b; seed
+    2's a only 0.9 inside, so a = 1.56 +- 0.05 is near the band's top, not at its centre.
+    Torricelli's a = 1, b = 1/2 (the frictionless bed above) lie 3.3 and 5 tolerances away.  Not tested: the flat-bottomed silo's stagnant corners; at the floor the corner
+    nodes move at 4-10 % of the speed above the orifice (0.003-0.008 against 0.075 m/s), 15-35
+    % of the bed's speed 40 mm up: they creep (docs/paper-comparison.md)."""
+    (c0, r0), (ct, rt), (cw, rw) = (discharge[k] for k in ("base_mui", "tall_mui", "wide_mui"))
+    for r in (r0, rt, rw):
+        assert r["lost_kg"] == 0 and r["quasi_steady"], r
+    b = math.log(rt["m_dot"] / r0["m_dot"]) / math.log(_h_tot(ct) / _h_tot(c0))
+    a = math.log(rw["m_dot"] / r0["m_dot"]) / math.log(cw.outlet.width / c0.outlet.width)
+    print(f"\nmu(I) and mu_w = {MU_W}: m_dot {r0['m_dot']:.1f}, {rt['m_dot']:.1f} (H_tot "
+          f"{_h_tot(ct):.2f} m), {rw['m_dot']:.1f} (W 16 mm): m_dot ~ W^{a:.3f} H^{b:.3f}")
+    assert a == pytest.approx(1.5, abs=0.15)
+    assert abs(b) < 0.1
