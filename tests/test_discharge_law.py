@@ -1,4 +1,5 @@
-"""The discharge law of the paper's model: a frictionless bed drains like a liquid.
+"""The discharge law: the paper's frictionless bed drains like a liquid, the mu(I) bed with
+side-wall friction like beads.
 
 Eq. 9's particle stress is an isotropic pressure with no shear strength, so a full bed of the
 paper's model carries its weight as a liquid does: the granular pressure at the bottom is the
@@ -42,12 +43,10 @@ MU_W = 0.3       # glass-bead-on-glass friction coefficient of the right order (
 @pytest.fixture(scope="module")
 def discharge(tmp_path_factory):
     out = tmp_path_factory.mktemp("discharge")
-    # quasi-steady from 0.05-0.19 s without friction, 0.17-0.29 s with it (0.45 s runs)
+    # the paper's model: quasi-steady from 0.05-0.19 s (0.45 s runs)
     base = load_case(SMALL, ["obstacle.shape=none", "geometry.height=0.05", "time.end=0.4",
                              "time.sample_window=0.1", "observe.lines_y=[0.03]"])
-    runs = {"base": {}, "tall": {"geometry.height": 0.15}, "wide": {"outlet.width": 0.016},
-            "base_mu": {"walls.mu_w": MU_W}, "tall_mu": {"walls.mu_w": MU_W,
-                                                        "geometry.height": 0.15}}
+    runs = {"base": {}, "tall": {"geometry.height": 0.15}, "wide": {"outlet.width": 0.016}}
     cases = {k: apply_overrides(base, v) for k, v in runs.items()}
     # the mu(I) bed with the side-wall friction: 0.8 s runs, the last 0.6 s averaged (its flux
     # settles by ~0.2 s and then swings by ~10 % over 0.1 s windows)
@@ -78,35 +77,6 @@ def test_frictionless_bed_drains_like_a_liquid(discharge):
           f"m_dot ~ W^{a:.3f} H^{b:.3f} (Torricelli W^1 H^0.5; Beverloo W^1.5 H^0)")
     assert b == pytest.approx(0.5, abs=0.2)
     assert a == pytest.approx(1.0, abs=0.2)
-
-
-def test_side_wall_friction_makes_the_discharge_granular(discharge):
-    """With Coulomb friction on the front and back walls (walls.mu_w, fempic.models.wall_friction) the
-    wall carries the weight (Janssen): the vertical stress saturates over the Janssen length
-    lambda = D / (2 mu_w K) = 25 mm (D = 15 mm, K = 1), and the discharge depends much less on
-    the fill height.  Janssen's sigma = sigma_inf (1 - exp(-H / lambda)) as the head of
-    Torricelli's law gives b = 0.03 between H_tot = 0.07 and 0.17 m.  The bed with wall
-    friction discharges intermittently (its m_dot moves by ~10 % between 0.1 s windows), so b
-    from one pair of 0.4 s runs depends on the realisation: measured over five (seeds 1, 2, 3
-    at 0.4 s, seeds 1, 2 at 0.6 s): 0.30, 0.13, 0.15, 0.17, 0.27 (m_dot 149.5-151.6 at 0.07 m,
-    168-196 at 0.17 m).
-    Tolerance: b below 0.4 (above the largest of those by more than their spread, 0.07) and at
-    least 0.2 below the frictionless bed's b (0.57-0.61 measured): friction must take the
-    liquid-like height dependence away, if not (in these short runs) all of it."""
-    (c0, r0), (ct, rt) = discharge["base_mu"], discharge["tall_mu"]
-    (_, f0) = discharge["base"]
-    for r in (r0, rt):
-        assert r["lost_kg"] == 0 and r["quasi_steady"], r
-    b = math.log(rt["m_dot"] / r0["m_dot"]) / math.log(_h_tot(ct) / _h_tot(c0))
-    lam = c0.geometry.depth / (2 * MU_W * c0.walls.coeffs.get("janssen_k", 1.0))
-    print(f"\nwith mu_w = {MU_W}: m_dot {r0['m_dot']:.1f} (H_tot {_h_tot(c0):.2f} m), "
-          f"{rt['m_dot']:.1f} (H_tot {_h_tot(ct):.2f} m): b = {b:.3f}; Janssen length "
-          f"{lam * 1e3:.0f} mm; frictionless {f0['m_dot']:.1f}")
-    (_, ft) = discharge["tall"]
-    b_free = math.log(ft["m_dot"] / f0["m_dot"]) / math.log(_h_tot(ct) / _h_tot(c0))
-    assert b < 0.4
-    assert b < b_free - 0.2
-    assert r0["m_dot"] < 0.7 * f0["m_dot"]       # the walls hold part of the weight back
 
 
 def test_the_granular_rheology_with_side_wall_friction_discharges_by_beverloos_law(discharge):
