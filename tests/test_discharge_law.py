@@ -89,9 +89,10 @@ def test_the_granular_rheology_with_side_wall_friction_discharges_by_beverloos_l
     -0.030 (m_dot 32.3-32.6, 30.6-33.1 and 92.0-99.3); the test runs seed 1.  Tolerances: the
     issue's.  Seed 1 lies 2.8 seed-spreads (sd 0.05) inside the band in a and 1.5 in b; seed
     2's a only 0.9 inside, so a = 1.56 +- 0.05 is near the band's top, not at its centre.
-    Torricelli's a = 1, b = 1/2 (the frictionless bed above) lie 3.3 and 5 tolerances away.  Not tested: the flat-bottomed silo's stagnant corners; at the floor the corner
-    nodes move at 4-10 % of the speed above the orifice (0.003-0.008 against 0.075 m/s), 15-35
-    % of the bed's speed 40 mm up: they creep (docs/paper-comparison.md)."""
+    Torricelli's a = 1, b = 1/2 (the frictionless bed above) lie 3.3 and 5 tolerances away.
+    Not tested: the flat-bottomed silo's stagnant corners; at the floor the corner nodes move
+    at 4-10 % of the speed above the orifice (0.003-0.008 against 0.075 m/s), 15-35 % of the
+    bed's speed 40 mm up: they creep (docs/paper-comparison.md)."""
     (c0, r0), (ct, rt), (cw, rw) = (discharge[k] for k in ("base_mui", "tall_mui", "wide_mui"))
     for r in (r0, rt, rw):
         assert r["lost_kg"] == 0 and r["quasi_steady"], r

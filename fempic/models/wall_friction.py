@@ -194,7 +194,6 @@ class ColumnLoad:
         self.comm = MPI.COMM_SELF if comm is None else comm
         self.eps_contact = float(eps_contact)
         self.edges = np.zeros((self.nx, self.ny + 1))     # sigma at the bin edges, 0 = bottom
-        self.supported = np.ones((self.nx, self.ny), bool)
 
     def bin_centres(self):
         """(X, Y) of the bins' centres, (n_x, n_y) each (for the `solid` mask)."""
@@ -226,7 +225,7 @@ class ColumnLoad:
         lo = np.where(pad_s[:, :-2], eps, pad[:, :-2])
         hi = np.where(pad_s[:, 2:], eps, pad[:, 2:])
         dense = ((lo + eps + hi) / 3.0 >= self.eps_contact) & ~self.solid
-        sup = self.supported
+        sup = np.zeros_like(dense)
         below = np.ones(self.nx, bool)
         for j in range(self.ny):                      # up from the bottom
             sup[:, j] = dense[:, j] & below
