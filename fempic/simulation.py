@@ -459,10 +459,11 @@ class Simulation:
         if self.friction is not None:
             tau_p = (self.stress.tau(eps_p) if self.phi is None
                      else self.interp.value(self.phi, p.cell, lam))
+            eps_w = eps_p
             if self.column_load is not None:
                 self.column_load.update(p.x, p.volume())
-                tau_p = np.minimum(tau_p, self.column_load.at(p.x))
-            v_star = self.friction.apply(v_star, tau_p, eps_p, p.rho, D, dt)
+                tau_p, eps_w = self.column_load.pressing(p.x, tau_p, eps_p)
+            v_star = self.friction.apply(v_star, tau_p, eps_w, p.rho, D, dt)
         # what the parcels received from the gas this step, deposited where they were; the gas
         # feels -beta v_g + (beta v_p): drag implicit in the gas too
         mD = m * D

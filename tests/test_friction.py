@@ -113,38 +113,94 @@ def test_the_column_load_is_janssens_and_the_obstacle_carries_what_rests_on_it()
     assert np.max(np.abs(mid - t_inf * (1 - np.exp(-(0.2 - ym) / lam)))) < 0.02 * t_inf
 
 
-def test_a_band_over_a_void_rests_on_nothing_and_the_walls_do_not_hold_it():
-    """(J2): a dense band (eps_p 0.55, 0.1 < y < 0.2 m) has a column load only where it rests on
-    something.  Three 10 mm columns of 2 mm bins, D = 6 mm, mu_w = 0.3, eps_contact 0.45: over
-    a void (column 0) and over a loose layer at 0.3 that rests on the floor (column 2) the
-    band is not supported: its load is 0 everywhere, as is the loose layer's; on the obstacle
-    (a solid bin at 0.098 < y < 0.1, column 1) it is Janssen's closed form from the band's
-    top, tau_inf (1 - exp(-(0.2 - y) / lambda)), to round-off (1e-9, as in the test above).
-    The same columns filled to the floor at 0.55 carry the closed form in all three."""
+def test_a_band_over_a_void_rests_on_nothing_and_a_network_that_reaches_a_support_carries():
+    """(J2) on bins of known eps_p: three 10 mm columns of 2 mm bins, D = 6 mm, mu_w = 0.3,
+    eps_contact 0.45, a dense band (eps_p 0.55) in 0.1 < y < 0.2 m.  Reference: Janssen's
+    closed form tau_inf (1 - exp(-(y_top - y) / lambda)) from the top y_top of the dense run
+    (to round-off, 1e-9, as in the test above), and 0 where nothing supports the material.
+    - Over a void, nothing under any column: the band carries 0 everywhere.
+    - The same band with the obstacle under its middle column (a solid bin at 0.098 < y <
+      0.1): one contact network that reaches a support, so all three columns carry the
+      closed form from the band's top down to the obstacle in the middle column, to 0.102 in
+      the first (the band's bottom bin has a void under it, so its 3-bin mean, 0.37, is
+      loose) and to 0.1 in the third, whose loose layer (0.3) under the band carries 0 (the
+      band's bottom bin there: a mean of 0.47, dense).
+    - A band over a loose layer (0.3, 0.08 < y < 0.1) over a bed on the floor: the band's
+      network does not reach the floor, it carries 0; the bed carries the closed form from
+      its own top, 0.08.
+    - The columns filled to the floor at 0.55 carry the closed form in all three; with one
+      empty bin in the first column (0.15 < y < 0.152) the network goes round it: the three
+      bins it makes loose (the 3-bin mean) carry 0 and the column below carries on with the
+      weight of that bin missing, (J1)'s linear response to it:
+      - rho_p 0.55 g lambda (1 - exp(-dy / lambda)) exp(-(0.15 - y) / lambda) for y <= 0.15."""
     D, mu_w, rho_p = 0.006, 0.3, 2500.0
-    solid = np.zeros((3, 100), bool)
-    solid[1, 49] = True
-    cl = ColumnLoad((-0.015, 0.015), (0.0, 0.2), 0.01, 0.002, D, mu_w, 1.0, rho_p, G, solid,
-                    eps_contact=0.45)
+    cl = ColumnLoad((-0.015, 0.015), (0.0, 0.2), 0.01, 0.002, D, mu_w, 1.0, rho_p, G,
+                    np.zeros((3, 100), bool), eps_contact=0.45)
     X, Y = cl.bin_centres()                             # one point per bin, at its centre
-    x = np.c_[X.ravel(), Y.ravel()]
-    band = Y.ravel() > 0.1
-    eps = np.where(band, 0.55, 0.0)
-    eps[(np.abs(X.ravel() - 0.01) < 1e-9) & ~band] = 0.3     # column 2's loose layer
-    eps[solid.ravel()] = 0.0
-    vol = eps * cl.dx * cl.dy * D
-    cl.update(x, vol)
+    x, X, Y = np.c_[X.ravel(), Y.ravel()], X.ravel(), Y.ravel()
     lam, t_inf = D / (2 * mu_w), janssen_stress(rho_p, 0.55, G, D, mu_w)
     y = np.linspace(0.0, 0.2, 101)
-    assert not cl.edges[0].any() and not cl.edges[2].any()
-    on_plate = np.where(y >= 0.1 - 1e-12, t_inf * (1 - np.exp(-(0.2 - y) / lam)), 0.0)
-    assert cl.edges[1] == pytest.approx(on_plate, rel=1e-9, abs=1e-9)
-    full = np.full_like(eps, 0.55)
-    full[solid.ravel()] = 0.0
-    cl.update(x, full * cl.dx * cl.dy * D)
-    free = t_inf * (1 - np.exp(-(0.2 - y) / lam))
-    assert cl.edges[0] == pytest.approx(free, rel=1e-9)
-    assert cl.edges[2] == pytest.approx(free, rel=1e-9)
+
+    def load(eps):
+        return cl.update(x, eps * cl.dx * cl.dy * D)
+
+    def closed(top, bottom):
+        return np.where((y >= bottom - 1e-12) & (y <= top + 1e-12),
+                        t_inf * (1 - np.exp(-(top - y) / lam)), 0.0)
+
+    band = np.where(Y > 0.1, 0.55, 0.0)
+    assert not load(band).any()
+    cl.solid[1, 49] = True
+    eps = band.copy()
+    eps[(np.abs(X - 0.01) < 1e-9) & (Y < 0.1)] = 0.3    # the third column's loose layer
+    eps[cl.solid.ravel()] = 0.0
+    edges = load(eps)
+    assert edges[1] == pytest.approx(closed(0.2, 0.1), rel=1e-9, abs=1e-9)
+    assert edges[0] == pytest.approx(closed(0.2, 0.102), rel=1e-9, abs=1e-9)
+    assert edges[2] == pytest.approx(closed(0.2, 0.1), rel=1e-9, abs=1e-9)
+    cl.solid[:] = False
+    eps = np.where(Y > 0.1, 0.55, np.where(Y > 0.08, 0.3, 0.55))
+    edges = load(eps)
+    for c in range(3):
+        assert edges[c] == pytest.approx(closed(0.08, 0.0), rel=1e-9, abs=1e-9)
+    edges = load(np.full_like(band, 0.55))
+    for c in range(3):
+        assert edges[c] == pytest.approx(closed(0.2, 0.0), rel=1e-9)
+    hole = np.full_like(band, 0.55)
+    hole[(np.abs(X + 0.01) < 1e-9) & (np.abs(Y - 0.151) < 1e-9)] = 0.0
+    edges = load(hole)
+    missing = np.where(y <= 0.15 + 1e-12, rho_p * 0.55 * G * lam * (1 - np.exp(-0.002 / lam))
+                       * np.exp(-(0.15 - np.minimum(y, 0.15)) / lam), 0.0)
+    expect = closed(0.2, 0.0) - missing
+    expect[74:77] = 0.0                                 # the bottom edges of the loose bins
+    assert edges[0] == pytest.approx(expect, rel=1e-9, abs=1e-9)
+    assert edges[1] == pytest.approx(closed(0.2, 0.0), rel=1e-9)
+
+
+def test_the_walls_never_hold_more_than_the_weight_the_column_balance_gave():
+    """(F1) with wall_stress = column on a uniform column at eps_p 0.55 (10 mm column of 2 mm
+    bins, D = 6 mm, mu_w = 0.3): the deceleration of a parcel at depth h is at most the
+    column's own, g (1 - exp(-h / lambda)) (Janssen: the walls carry that share of the weight),
+    also for parcels whose filtered eps_p (0.3 here: a coarser field than the bins) is below
+    their bin's (on those alone the walls would hold 1.8 times the weight).  Exact up to the linear interpolation of
+    sigma_J inside a bin (< 2 % of tau_inf, the test above), so 2 % of g."""
+    D, mu_w, rho_p, eps = 0.006, 0.3, 2500.0, 0.55
+    cl = ColumnLoad((-0.005, 0.005), (0.0, 0.2), 0.01, 0.002, D, mu_w, 1.0, rho_p, G,
+                    eps_contact=0.45)
+    X, Y = cl.bin_centres()
+    x = np.c_[X.ravel(), Y.ravel()]
+    cl.update(x, np.full(x.shape[0], eps * cl.dx * cl.dy * D))
+    y = np.linspace(0.0005, 0.1995, 200)
+    pts = np.c_[np.zeros_like(y), y]
+    wall = SideWallFriction(mu_w, D, wall_stress="column")
+    for eps_p in (0.55, 0.3):
+        tau_w, eps_w = cl.pressing(pts, np.full_like(y, 1e4), np.full_like(y, eps_p))
+        a = wall.deceleration(tau_w, eps_w, rho_p)
+        bound = G * (1 - np.exp(-(0.2 - y) / (D / (2 * mu_w))))
+        assert np.all(a <= bound + 0.02 * G)
+        assert a[0] == pytest.approx(bound[0], rel=0.02)
+    # on the filtered eps_p alone the walls would hold 0.55 / 0.3 times the column's weight
+    assert wall.deceleration(tau_w[:1], 0.3, rho_p)[0] > 1.8 * G
 
 
 def test_side_wall_friction_is_a_quasi_2d_model():

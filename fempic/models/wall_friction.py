@@ -45,11 +45,17 @@ over material too loose to have a contact network) has a free bottom, where that
 and no distribution of sigma >= 0 then lets the walls hold it: it falls, and while it falls
 nothing compresses it against the walls.  So a bin is *dense* where its eps_p (the mean of
 the bin and its two vertical neighbours, to keep one bin's sampling noise from cutting a
-column) is at least ``walls.eps_contact``, and *supported* where it is dense and rests on
-the bottom of the channel, on the obstacle or on a supported bin:
+column) is at least ``walls.eps_contact``, and *supported* where its contact network
+reaches a support: where it belongs to a cluster of dense bins (bins sharing a face) that
+holds a bin on the bottom of the channel or right above the obstacle.  The network carries
+its load round a loose bin and over a gap it spans (an arch over the orifice, the bed beside
+a void); a cluster that reaches no support has a free bottom:
 
-    sigma_J = (J1) integrated down through the dense bins, restarted at 0 below a loose bin or
-              the obstacle,   where the bin is supported;   0 elsewhere.            (J2)
+    sigma_J = (J1) integrated down each column, restarted at 0 below the obstacle and at the
+              top of a cluster, where the bin is supported;   0 elsewhere.          (J2)
+
+A loose bin between two bins of one cluster passes the load on (the network goes round it);
+a cluster under a loose layer that separates it from another starts from 0.
 
 Without (J2) a dense band over a void still gets its saturated Janssen load and hangs on the
 walls: the parcel-per-bead DEM case then drains in slugs (a quarter-bead parcel size more so),
@@ -177,8 +183,8 @@ class ColumnLoad:
     each step the parcels' solid volume is summed per bin over all ranks (one Allreduce of
     n_x n_y numbers), eps_p = volume / (dx dy D), and (J1) is integrated down every column
     from sigma = 0 at the top, restarted at 0 below a bin the obstacle touches (`solid`, a
-    boolean (n_x, n_y) array, row 0 at the bottom) and below a loose bin, and kept only in the
-    supported bins (J2, `eps_contact`; 0 keeps every bin).  A parcel's sigma_J is the linear
+    boolean (n_x, n_y) array, row 0 at the bottom) and at the top of each cluster of dense
+    bins, and kept only in the supported bins (J2, `eps_contact`; 0 keeps every bin).  A parcel's sigma_J is the linear
     interpolation between its bin's top and bottom values."""
 
     def __init__(self, x_range, y_range, dx, dy, depth, mu_w, janssen_k, rho_p, g,
@@ -194,6 +200,7 @@ class ColumnLoad:
         self.comm = MPI.COMM_SELF if comm is None else comm
         self.eps_contact = float(eps_contact)
         self.edges = np.zeros((self.nx, self.ny + 1))     # sigma at the bin edges, 0 = bottom
+        self.eps = np.zeros((self.nx, self.ny))           # the bins' eps_p at the last update
 
     def bin_centres(self):
         """(X, Y) of the bins' centres, (n_x, n_y) each (for the `solid` mask)."""
@@ -215,27 +222,53 @@ class ColumnLoad:
         total = np.empty_like(vol)
         self.comm.Allreduce(vol, total, op=MPI.SUM)
         eps = total.reshape(self.nx, self.ny) / (self.dx * self.dy * self.depth)
+        self.eps = eps
         decay = math.exp(-self.dy / self.lam)
         gain = self.rho_g * self.lam * (1.0 - decay)
         # (J2): dense bins (a 3-bin vertical mean of eps_p at least eps_contact), and the
-        # supported ones: dense, resting on the bottom, the obstacle or a supported bin
+        # supported ones: those whose cluster of dense bins reaches the bottom or the obstacle
         # (a solid neighbour, the obstacle, counts as the bin itself: it is no void)
         pad = np.pad(eps, ((0, 0), (1, 1)), mode="edge")
         pad_s = np.pad(self.solid, ((0, 0), (1, 1)), mode="constant")
         lo = np.where(pad_s[:, :-2], eps, pad[:, :-2])
         hi = np.where(pad_s[:, 2:], eps, pad[:, 2:])
         dense = ((lo + eps + hi) / 3.0 >= self.eps_contact) & ~self.solid
-        sup = np.zeros_like(dense)
-        below = np.ones(self.nx, bool)
-        for j in range(self.ny):                      # up from the bottom
-            sup[:, j] = dense[:, j] & below
-            below = sup[:, j] | self.solid[:, j]
+        sup, label = self.supported(dense)
         s = np.zeros(self.nx)
+        last = np.zeros(self.nx, int)                 # the cluster of the last dense bin above
         self.edges[:, self.ny] = 0.0
         for j in range(self.ny - 1, -1, -1):          # down from the top, bin by bin
-            s = np.where(dense[:, j], s * decay + gain * eps[:, j], 0.0)
+            # a loose bin passes its column's load on, a dense one carries it on when it is
+            # in the cluster of the dense bin above it; a new cluster starts from 0
+            carry = ~dense[:, j] | (label[:, j] == last)
+            s = np.where(carry, s * decay, 0.0) + gain * eps[:, j]
+            s[self.solid[:, j]] = 0.0
+            last = np.where(self.solid[:, j], 0, np.where(dense[:, j], label[:, j], last))
             self.edges[:, j] = np.where(sup[:, j], s, 0.0)
         return self.edges
+
+    def supported(self, dense):
+        """(J2) The dense bins whose contact network reaches a support, and the clusters'
+        labels (0 on loose bins): a cluster is a set of dense bins connected through shared
+        faces, and it is supported when it holds a bin on the bottom row or right above the
+        obstacle.  A cluster is one network of contacts, so its load goes round a loose bin
+        and over a gap the cluster spans, as an arch does; a cluster that reaches no support
+        has a free bottom and carries nothing."""
+        from scipy import ndimage
+        label, _ = ndimage.label(dense)           # 4-connectivity: bins sharing a face
+        seed = np.zeros_like(dense)
+        seed[:, 0] = dense[:, 0]
+        seed[:, 1:] = dense[:, 1:] & self.solid[:, :-1]
+        return np.isin(label, np.unique(label[seed])) & dense, label
+
+    def pressing(self, x, tau_p, eps_p):
+        """(tau_w, eps_w) for (F1) at the points x ((N, 2)): the walls press with no more
+        than the column load, tau_w = min(tau_p, sigma_J), on the larger of the parcel's
+        eps_p and its bin's, the solid the column balance (J1) weighed, so that the friction
+        per unit volume never exceeds the weight that balance gave it."""
+        ix, iy, _ = self._index(np.asarray(x, float))
+        return (np.minimum(tau_p, self.at(x)),
+                np.maximum(np.asarray(eps_p, float), self.eps[ix, iy]))
 
     def at(self, x):
         """sigma_J at the points x ((N, 2)), Pa."""
