@@ -47,8 +47,8 @@ model).
 # Both runs print a note: with the paper's p_s, eq. 9's stress of the fed band (eps_p 0.55:
 # 333 Pa) exceeds the 135 Pa at which the gap's walls carry a bed's weight, so the band can hang
 # on the walls (docs/paper-comparison.md). `--set walls.wall_stress=column` lets the walls
-# press with no more than each column's load instead, and with nothing on a band that rests on
-# nothing (eqs J1-J2).
+# press with no more than each column's load instead, and with nothing on a band whose contact
+# network rests on nothing (eqs J1-J2).
 
 # +
 import argparse
