@@ -106,7 +106,8 @@ class SideWallFriction:
         Coefficient("eps_contact", 0.45, "-", "with wall_stress = column: the volume fraction "
                     "below which a column's bin has no contact network, carries no load and "
                     "supports nothing above it (J2); below the loosest flowing bed of beads "
-                    "(~0.5-0.55) by a margin for the bins' sampling noise", lo=0.0, hi=1.0))
+                    "(~0.5-0.55) by a margin for the bins' sampling noise", lo=0.0, hi=1.0,
+                    hi_open=True))
 
     def __init__(self, mu_w, depth, janssen_k=1.0, wall_stress="tau_p", eps_contact=0.45):
         for key, val in (("walls.mu_w", mu_w), ("walls.janssen_k", janssen_k)):
