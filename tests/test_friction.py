@@ -182,8 +182,9 @@ def test_the_walls_never_hold_more_than_the_weight_the_column_balance_gave():
     bins, D = 6 mm, mu_w = 0.3): the deceleration of a parcel at depth h is at most the
     column's own, g (1 - exp(-h / lambda)) (Janssen: the walls carry that share of the weight),
     also for parcels whose filtered eps_p (0.3 here: a coarser field than the bins) is below
-    their bin's (on those alone the walls would hold 1.8 times the weight).  Exact up to the linear interpolation of
-    sigma_J inside a bin (< 2 % of tau_inf, the test above), so 2 % of g."""
+    their bin's (on those alone the walls would hold 1.8 times the weight).  Exact up to the
+    linear interpolation of sigma_J inside a bin (< 2 % of tau_inf, the test above), so 2 %
+    of g."""
     D, mu_w, rho_p, eps = 0.006, 0.3, 2500.0, 0.55
     cl = ColumnLoad((-0.005, 0.005), (0.0, 0.2), 0.01, 0.002, D, mu_w, 1.0, rho_p, G,
                     eps_contact=0.45)

@@ -57,9 +57,8 @@ a void); a cluster that reaches no support has a free bottom:
 A loose bin between two bins of one cluster passes the load on (the network goes round it);
 a cluster under a loose layer that separates it from another starts from 0.
 
-Without (J2) a dense band over a void still gets its saturated Janssen load and hangs on the
-walls: the parcel-per-bead DEM case then drains in slugs (a quarter-bead parcel size more so),
-which no real bed does.
+Without (J2) a band with a free bottom still gets a Janssen load from its top, and its walls
+slow it (it falls at ~g lambda / H rather than g), which a band that rests on nothing is not.
 
 Coulomb friction is rate independent and can hold a parcel still.  It is integrated over the
 step exactly for a_w frozen (dv/dt = -a_w v / |v|), together with the implicit drag factor
@@ -185,8 +184,8 @@ class ColumnLoad:
     n_x n_y numbers), eps_p = volume / (dx dy D), and (J1) is integrated down every column
     from sigma = 0 at the top, restarted at 0 below a bin the obstacle touches (`solid`, a
     boolean (n_x, n_y) array, row 0 at the bottom) and at the top of each cluster of dense
-    bins, and kept only in the supported bins (J2, `eps_contact`; 0 keeps every bin).  A parcel's sigma_J is the linear
-    interpolation between its bin's top and bottom values."""
+    bins, and kept only in the supported bins (J2, `eps_contact`; 0 keeps every bin).  A
+    parcel's sigma_J is the linear interpolation between its bin's top and bottom values."""
 
     def __init__(self, x_range, y_range, dx, dy, depth, mu_w, janssen_k, rho_p, g,
                  solid=None, comm=None, eps_contact=0.0):
