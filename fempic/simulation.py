@@ -503,7 +503,7 @@ class Simulation:
         self._record_packing(self.packing.iterations)
         lam = self.barycentric()
         eps_here = self.interp.value(eps_star, p.cell, lam)
-        grad_phi = self.interp.grad(self.phi, p.cell, lam)
+        grad_phi = self.packing.gradient_at(self.phi, self.interp, p.cell, lam)
         du = self.packing.correction_velocity(grad_phi, eps_here, p.extra["D"], dt)
         self.timing["coupling"] += _time.perf_counter() - tic
         tic = _time.perf_counter()

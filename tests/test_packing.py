@@ -382,3 +382,38 @@ def test_sub_filter_excess_is_what_the_packing_pushes_apart(hc):
     assert np.sum(m[others] * (e_new[others] - 0.58)) == pytest.approx(moved, rel=1e-8)
     with pytest.raises(ValueError, match="packing.eps_sub"):
         PACKING.create("implicit", stress=hc, V=V, rho_p=RHO_P, eps_sub=1.5)
+
+
+def test_the_nodal_gradient_is_exact_for_a_linear_phi_and_smooth_inside(hc):
+    """packing.gradient = nodal (G1) on a 3 x 1 cm box of 1 mm triangles, at 400 random points.
+    Reference: for phi = 3 + 200 x - 50 y the lumped projection of grad(phi) is (200, -50) at
+    every node, boundary nodes included (each node's mean of a constant), so the points get it
+    to round-off (1e-9 relative); the element gradient is the same there.  For phi = x^2 the
+    element gradient is constant on each element, 2 x0 + h on an element spanning x0 .. x0 + h,
+    so it misses 2 x by up to h (the test asserts more than h / 4, so the comparison can fail);
+    the nodal one is each interior node's patch mean, 2 x_i on this symmetric mesh, and its
+    linear interpolation is 2 x itself away from the boundary (1 % of h allowed)."""
+    from fempic.fem.interpolation import Interpolator
+    from fempic.fem.locate import CellGeometry, Locator
+    h = 0.001
+    V = box(0.03, 0.01, h)
+    cg = CellGeometry(V.mesh)
+    loc = Locator(cg)
+    x = np.random.default_rng(3).uniform((0.0, 0.0), (0.03, 0.01), (400, 2))
+    cells = loc.search(x)
+    x, cells = x[cells >= 0], cells[cells >= 0]
+    lam, interp = loc.barycentric(x, cells), Interpolator(cg)
+    nodal = ImplicitPacking(hc, V, rho_p=RHO_P, gradient="nodal")
+    element = ImplicitPacking(hc, V, rho_p=RHO_P)
+    phi = fem.Function(V)
+    phi.interpolate(lambda p: 3.0 + 200.0 * p[0] - 50.0 * p[1])
+    for pk in (nodal, element):
+        g = pk.gradient_at(phi, interp, cells, lam)
+        assert g == pytest.approx(np.broadcast_to([200.0, -50.0], g.shape), rel=1e-9)
+    phi.interpolate(lambda p: p[0] ** 2)
+    inner = ((x[:, 0] > 2 * h) & (x[:, 0] < 0.03 - 2 * h) & (x[:, 1] > 2 * h)
+             & (x[:, 1] < 0.01 - 2 * h))
+    g_n = nodal.gradient_at(phi, interp, cells[inner], lam[inner])
+    g_e = element.gradient_at(phi, interp, cells[inner], lam[inner])
+    assert np.abs(g_e[:, 0] - 2 * x[inner, 0]).max() > h / 4
+    assert np.abs(g_n[:, 0] - 2 * x[inner, 0]).max() < 0.01 * h

@@ -106,8 +106,8 @@ class JointBalance:
         for k in range(1, self.max_it + 1):
             phi = pk.solve(target, dt, coef=coef)
             self.packing_iterations += pk.iterations
-            du = pk.correction_velocity(self.interp.grad(phi, p.cell, lam), eps_here,
-                                        p.extra["D"], dt)
+            du = pk.correction_velocity(pk.gradient_at(phi, self.interp, p.cell, lam),
+                                        eps_here, p.extra["D"], dt)
             j_w = self.proj.deposit(weights[:, None] * (v0 + du), p, lam=lam)
             delta = fr.correction(rho_w, j_w, phi, dt)
             self.frictional_iterations += fr.iterations

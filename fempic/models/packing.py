@@ -87,12 +87,18 @@ class Packing(Model):
                     "off", lo=0.0, hi=1.0, hi_open=True),
         Coefficient("eps_min", 0.01, "-", "floor of eps_p in the correction's 1 / eps_p "
                     "(isolated parcels in nearly empty cells)", lo=0.0, hi=1.0, lo_open=True,
-                    hi_open=True))
+                    hi_open=True),
+        Coefficient("gradient", "element", "-", "grad(phi) at a parcel: element (P1's own, "
+                    "constant on each element) or nodal (grad(phi) projected onto the P1 "
+                    "nodes with the lumped mass, then interpolated: continuous)", kind="str",
+                    choices=("element", "nodal")))
 
     def __init__(self, stress, V, rho_p=None, facet_tags=None, open_tags=(),
-                 petsc_options=None, eps_min=0.01, eps_sub=0.0):
+                 petsc_options=None, eps_min=0.01, eps_sub=0.0, gradient="element"):
         from dolfinx import fem
         c = Packing.all_coefficients()
+        self.gradient = c["gradient"].check("packing.gradient", gradient)
+        self._nodal_grad = None
         self.stress = stress
         self.V = V
         if rho_p is not None and not rho_p > 0:
@@ -162,6 +168,42 @@ class Packing(Model):
         out = fem.Function(eps_filtered.function_space, name="eps_packing")
         out.x.array[:] = eps_filtered.x.array + np.maximum(eps_raw.x.array - self.eps_sub, 0.0)
         compat.scatter_forward(out)
+        return out
+
+    def gradient_at(self, phi, interp, cells, lam):
+        """grad(phi) at the parcels ((N, gdim)), as ``packing.gradient`` says:
+
+            element:  grad(phi) of P1, constant on each element (interp.grad)
+            nodal:    g_i = int grad(phi) psi_i dx / int psi_i dx at each node i, then
+                      g(x_p) = sum_i g_i psi_i(x_p)                                   (G1)
+
+        (G1) is exact for a linear phi and continuous across the elements: a parcel's
+        correction does not jump at an element's edge, so it cannot drive parcels onto the
+        edges where the element gradient turns, below the filter's length."""
+        if self.gradient == "element":
+            return interp.grad(phi, cells, lam)
+        import ufl
+        from dolfinx import fem
+        from fempic.fem import compat
+        V = phi.function_space
+        if self._nodal_grad is None or self._nodal_grad[0] is not V:
+            gd = V.mesh.geometry.dim
+            src, w = fem.Function(V), ufl.TestFunction(V)
+            forms = [compat.form(src.dx(k) * w * ufl.dx) for k in range(gd)]
+            m = compat.assemble_vector(compat.form(w * ufl.dx))
+            compat.ghost_update_add(m)
+            self._nodal_grad = (V, src, forms, m.array.copy(),
+                                [fem.Function(V) for _ in range(gd)])
+        _, src, forms, m, g = self._nodal_grad
+        src.x.array[:] = phi.x.array
+        n = m.size
+        out = np.empty((len(cells), len(forms)))
+        for k, (form, gk) in enumerate(zip(forms, g)):
+            b = compat.assemble_vector(form)
+            compat.ghost_update_add(b)
+            gk.x.array[:n] = b.array / m
+            compat.scatter_forward(gk)
+            out[:, k] = interp.value(gk, cells, lam).reshape(-1)
         return out
 
     def correction_velocity(self, grad_phi_at_parcels, eps_p_at_parcels, D_at_parcels, dt,
@@ -263,9 +305,11 @@ class ImplicitPacking(Packing):
                     doc="a Newton that does not converge stops the run (SolverError, exit 3)"))
 
     def __init__(self, stress, V, rho_p=None, facet_tags=None, open_tags=(),
-                 petsc_options=None, eps_min=0.01, eps_sub=0.0, rtol=1e-10, max_it=60,
-                 eps_switch=None, use_previous=True, raise_on_failure=False):
-        super().__init__(stress, V, rho_p=rho_p, eps_min=eps_min, eps_sub=eps_sub)
+                 petsc_options=None, eps_min=0.01, eps_sub=0.0, gradient="element",
+                 rtol=1e-10, max_it=60, eps_switch=None, use_previous=True,
+                 raise_on_failure=False):
+        super().__init__(stress, V, rho_p=rho_p, eps_min=eps_min, eps_sub=eps_sub,
+                         gradient=gradient)
         import ufl
         from dolfinx import fem
         from petsc4py import PETSc
