@@ -266,11 +266,14 @@ class ColumnLoad:
         than the column load, tau_w = min(tau_p, sigma_J), on the larger of the parcel's
         eps_p and its bin's, the solid the column balance (J1) weighed, so that the friction
         per unit volume never exceeds the weight that balance gave it."""
-        ix, iy, _ = self._index(np.asarray(x, float))
-        return (np.minimum(tau_p, self.at(x)),
+        ix, iy, f = self._index(np.asarray(x, float))
+        return (np.minimum(tau_p, self._sigma(ix, iy, f)),
                 np.maximum(np.asarray(eps_p, float), self.eps[ix, iy]))
 
     def at(self, x):
         """sigma_J at the points x ((N, 2)), Pa."""
-        ix, iy, f = self._index(np.asarray(x, float))
+        return self._sigma(*self._index(np.asarray(x, float)))
+
+    def _sigma(self, ix, iy, f):
+        """sigma_J in bins (ix, iy) at the fraction f of the bin's height from its bottom."""
         return self.edges[ix, iy] * (1.0 - f) + self.edges[ix, iy + 1] * f
