@@ -197,7 +197,7 @@ class Simulation:
         self.notes, self.column_load = [], None
         fr = self.friction
         if fr is not None and fr.active and fr.wall_stress == "column":
-            h = case.mesh.size
+            h = fr.column_bin or case.mesh.size
             cl = ColumnLoad((-geo.width / 2, geo.width / 2),
                             (-geo.outlet_height, geo.height + geo.feed_height), h, h,
                             self.depth, fr.mu_w, fr.janssen_k, par.density, -self.g_eff[1],

@@ -262,3 +262,31 @@ def test_settled_bed_follows_janssen(janssen_bed):
     deep = ys < y_bot + 0.75 * (y_top - y_bot)
     assert hydro[0] > 1.8 * tau[0]                # the column is tall enough to tell them apart
     assert np.allclose(phi[deep], tau[deep], rtol=0.15), np.c_[ys, phi, tau][deep][::40]
+
+
+def test_the_column_bins_are_a_length_of_the_bed_not_of_the_mesh():
+    """walls.column_bin sets the column balance's bins (omitted: mesh.size).  On a uniform
+    bed (eps_p 0.55 in the bins from the floor up to y = 0.06 m, the case's gap D, mu_w =
+    0.5) the bin-wise exact step of (J1) gives reference 3's closed form at every bin edge
+    whatever the bin size (1e-9 relative, round-off), from the top of the contact network:
+    the surface bin is loose by (J2) (its 3-bin mean, 2/3 of 0.55, is below eps_contact), so
+    the network starts one bin below the bed's top.  The size is the coarse-graining of the
+    contact network, not an accuracy."""
+    base = OVERRIDES + ["walls.wall_stress=column"]
+    for extra, size in (([], 0.0025), (["walls.column_bin=0.005"], 0.005)):
+        sim = Simulation(load_case("demos/cases/cylinder_small.toml", base + extra),
+                         comm=MPI.COMM_SELF)
+        cl = sim.column_load
+        assert (cl.dx, cl.dy) == pytest.approx((size, size), rel=1e-9)
+        X, Y = cl.bin_centres()
+        inside = Y < 0.06                               # the bins of the bed, none solid
+        x = np.c_[X[inside], Y[inside]]
+        D, rho_p = sim.case.geometry.depth, sim.case.particles.density
+        cl.update(x, np.full(x.shape[0], 0.55 * cl.dx * cl.dy * D))
+        lam, t_inf = D / (2 * MU_W), janssen_stress(rho_p, 0.55, -sim.g_eff[1], D, MU_W)
+        y = cl.y0 + cl.dy * np.arange(cl.ny + 1)
+        top = Y[inside].max() + 0.5 * cl.dy - cl.dy     # the network's top
+        net = y <= top + 1e-12
+        ref = t_inf * (1 - np.exp(-(top - y[net]) / lam))
+        assert cl.edges[:, net] == pytest.approx(np.tile(ref, (cl.nx, 1)), rel=1e-9, abs=1e-9)
+        assert np.all(cl.edges[:, ~net] == 0.0)

@@ -106,9 +106,13 @@ class SideWallFriction:
                     "below which a column's bin has no contact network, carries no load and "
                     "supports nothing above it (J2); below the loosest flowing bed of beads "
                     "(~0.5-0.55) by a margin for the bins' sampling noise", lo=0.0, hi=1.0,
-                    hi_open=True))
+                    hi_open=True),
+        Coefficient("column_bin", None, "m", "with wall_stress = column: the width and height "
+                    "of the column balance's bins (J1-J2), a length of the bed, not of the "
+                    "mesh (a few bead diameters); omitted: mesh.size", lo=0.0, lo_open=True))
 
-    def __init__(self, mu_w, depth, janssen_k=1.0, wall_stress="tau_p", eps_contact=0.45):
+    def __init__(self, mu_w, depth, janssen_k=1.0, wall_stress="tau_p", eps_contact=0.45,
+                 column_bin=None):
         for key, val in (("walls.mu_w", mu_w), ("walls.janssen_k", janssen_k)):
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
                 raise ValueError(f"{key} = {val!r}; allowed: a number >= 0")
@@ -121,6 +125,11 @@ class SideWallFriction:
         if not (isinstance(eps_contact, (int, float)) and 0.0 <= eps_contact < 1.0):
             raise ValueError(f"walls.eps_contact = {eps_contact!r}; allowed: 0 <= value < 1")
         self.wall_stress, self.eps_contact = wall_stress, float(eps_contact)
+        if column_bin is not None and not (isinstance(column_bin, (int, float))
+                                           and math.isfinite(column_bin) and column_bin > 0):
+            raise ValueError(f"walls.column_bin = {column_bin!r}; allowed: a length > 0 (m), "
+                             "or omitted (mesh.size)")
+        self.column_bin = None if column_bin is None else float(column_bin)
         self.active = self.mu_w > 0 and self.janssen_k > 0
 
     def deceleration(self, tau_p, eps_p, rho_p):

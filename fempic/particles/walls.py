@@ -101,7 +101,7 @@ class RestitutionWalls(Model):
 
     def __init__(self, r_n=0.90, r_t=0.99, wall_tags=(4, 5), exit_tags=(2, 3), depth=None,
                  mu_w=0.0, janssen_k=1.0, wall_stress="tau_p", eps_contact=0.45,
-                 max_rounds=6):
+                 column_bin=None, max_rounds=6):
         c = self.all_coefficients()
         r_n, r_t = c["r_n"].check("walls.r_n", r_n), c["r_t"].check("walls.r_t", r_t)
         if set(wall_tags) & set(exit_tags):
@@ -114,7 +114,7 @@ class RestitutionWalls(Model):
         self.side_friction = None
         if mu_w and janssen_k:
             self.side_friction = SideWallFriction(mu_w, depth, janssen_k, wall_stress,
-                                                  eps_contact)
+                                                  eps_contact, column_bin)
 
     def apply(self, parcels, x_old, locator):
         """Move every parcel from x_old (inside, in parcels.cell) to parcels.x, with walls.
