@@ -54,12 +54,13 @@ model).
 import argparse
 import json
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
 from mpi4py import MPI
 
-from fempic.case import apply_overrides, case_to_toml, load_case, shipped_case
+from fempic.case import CaseError, apply_overrides, case_to_toml, load_case, shipped_case
 from fempic.observe.measured import read_measured
 from fempic.run import run_case
 from fempic.study import diagnosis
@@ -90,12 +91,20 @@ if not (args.data / "dem_plate.csv").is_file():
                      "tests/data/dem_plate or ../shared/data/dem_plate; or FEMPIC_DEM_DATA)")
 comm = MPI.COMM_WORLD
 say = print if comm.rank == 0 else (lambda *a, **k: None)
-base = load_case(shipped_case("dem_plate"), args.overrides
-                 + ([f"time.end={args.end}"] if args.end else []))
 models = [m.strip() for m in args.models.split(",") if m.strip()]
 unknown = [m for m in models if m not in MODELS]
 if unknown:
     raise SystemExit(f"--models {','.join(unknown)}: allowed {', '.join(MODELS)}")
+# each model's case: the shipped case, the model's settings, then the user's --set (which win)
+user = args.overrides + ([f"time.end={args.end}"] if args.end else [])
+cases = {}
+for name in models:
+    try:
+        cases[name] = apply_overrides(load_case(shipped_case("dem_plate"), MODELS[name]), user)
+    except CaseError as e:
+        say(f"demos/dem_plate.py: error: model {name}: {e}", file=sys.stderr)
+        sys.exit(2)
+base = cases[models[0]]
 # -
 
 # ## The DEM's numbers
@@ -145,7 +154,7 @@ def k_as_dem(rows, case):
 
 results = {}
 for name in models:
-    case = apply_overrides(base, MODELS[name])
+    case = cases[name]
     say(f"\n--- {name}: frictional.model = {case.frictional.model}")
     d = args.out / name
     same = (d / "case.toml").is_file() and (d / "case.toml").read_text() == case_to_toml(case)

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import pytest
 
+from fempic.case import load_case
+
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--end", "0.02", "--set", "time.sample_window=0.02", "--set", "mesh.size=0.005"]
 
@@ -142,12 +144,14 @@ def test_diagnose_demo(tmp_path):
 def test_dem_plate_demo(tmp_path):
     """Both models on the DEM's channel, tiny (40 steps on its own 4 mm cells): each run's
     ledger and meter (as above), and the comparison's files with a row per model; the DEM's own
-    figures read from its results (m_dot 208.4 kg/(m^2 s), k 1.77: its README)."""
+    figures read from its results (m_dot 208.4 kg/(m^2 s), k 1.77: its README).  A --set wins
+    over the model's own setting of the same key (mu_i sets packing.eps_sub = 0.8)."""
     out = tmp_path / "dem"
     _demo("dem_plate", "--end", "0.02", "--set", "time.sample_window=0.02", "--set",
-          "mesh.size=0.004", "--out", out)
+          "mesh.size=0.004", "--set", "packing.eps_sub=0.7", "--out", out)
     for model in ("paper", "mu_i"):
         _check_run(out / model)
+        assert load_case(out / model / "case.toml").packing.coeffs["eps_sub"] == 0.7
     rep = json.loads((out / "dem_plate.json").read_text())
     assert rep["dem"]["m_dot"] == pytest.approx(208.4, abs=0.05)
     assert rep["dem"]["k"] == pytest.approx(1.77, abs=0.005)
