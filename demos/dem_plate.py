@@ -38,11 +38,12 @@ model).
 #   Forterre & Pouliquen (Nature 2006: mu_s = tan 20.9 deg, mu_2 = tan 32.8 deg, I_0 = 0.279),
 #   the plate rough with the DEM's bead-wall mu = 0.3 (frictional.mu_wall, eq. C3) and the
 #   packing's sub-filter excess on (packing.eps_sub = 0.8, as the frictional models run).
-#   The two side walls are left to the parcels' restitution: their friction per unit volume,
-#   2 mu p / W, is 13 times smaller than the gap walls' 2 mu p / T (W = 80 mm, T = 6 mm), and
-#   with them rough too (`--set frictional.no_slip=obstacle+walls`) the bed jams: the
-#   frictional pressure is the packing's phi, which does not fall where the bed arches over
-#   the slot (docs/models.md, "Known limitations").
+#   The two side walls are left to the parcels' restitution (traction-free in the frictional
+#   solve): their friction per unit volume, 2 mu p / W, is 13 times smaller than the gap
+#   walls' 2 mu p / T (W = 80 mm, T = 6 mm) at one pressure p. With them Coulomb walls too
+#   (`--set frictional.no_slip=obstacle+walls`) they press with the packing's phi, which
+#   does not fall where the bed arches over the slot, while the gap's walls press with the
+#   column load (`walls.wall_stress = column`): the flux halves (docs/paper-comparison.md).
 #
 # Both runs print a note: with the paper's p_s, eq. 9's stress of the fed band (eps_p 0.55:
 # 333 Pa) exceeds the 135 Pa at which the gap's walls carry a bed's weight, so the band can hang
