@@ -125,11 +125,9 @@ class SideWallFriction:
         if not (isinstance(eps_contact, (int, float)) and 0.0 <= eps_contact < 1.0):
             raise ValueError(f"walls.eps_contact = {eps_contact!r}; allowed: 0 <= value < 1")
         self.wall_stress, self.eps_contact = wall_stress, float(eps_contact)
-        if column_bin is not None and not (isinstance(column_bin, (int, float))
-                                           and math.isfinite(column_bin) and column_bin > 0):
-            raise ValueError(f"walls.column_bin = {column_bin!r}; allowed: a length > 0 (m), "
-                             "or omitted (mesh.size)")
-        self.column_bin = None if column_bin is None else float(column_bin)
+        declared = {c.name: c for c in self.coefficients}["column_bin"]
+        self.column_bin = (None if column_bin is None
+                           else declared.check("walls.column_bin", column_bin))
         self.active = self.mu_w > 0 and self.janssen_k > 0
 
     def deceleration(self, tau_p, eps_p, rho_p):
