@@ -104,18 +104,21 @@ MU_I = lambda proj, ft: MuIRheology(proj, ft, TAGS, None, mu_s=0.5, mu_2=0.8,  #
 BUILD = {**MODELS, "coulomb_wall": WALL_MODEL, "mu_i": MU_I}
 
 
-def _slab(tau_ratio, steps, model="schaeffer", dt=5e-4, p_min_ratio=0.0):
+def _slab(tau_ratio, steps, model="schaeffer", dt=5e-4, p_min_ratio=0.0, setup=None):
     """A slab of beads (rho_m = 2474 x 0.58) between two rough walls (frictional.no_slip =
     walls), pressure p uniform with sin(phi_f) p = tau_ratio rho_m g b, falling from rest:
     the nodal solve (S2) stepped with u_hat = u + g dt; the frictional threshold p_min (F0)
-    is p_min_ratio p.  Returns the times, the mean velocity
-    of the free nodes, their mass per depth and the yield stress."""
+    is p_min_ratio p; setup(fr, case), if given, is called on the model before the first
+    step.  Returns the times, the mean velocity of the free nodes, their mass per depth and
+    the yield stress."""
     case = load_case("demos/cases/cylinder_small.toml", _overrides())
     dom = create_domain(case, MPI.COMM_SELF)
     mesh = dom.mesh
     Q1 = compat.scalar_space(mesh, 1)
     proj = Projector(mesh, Q1, depth=case.geometry.depth, cg=CellGeometry(mesh, dom.facet_tags))
     fr = BUILD[model](proj, dom.facet_tags)
+    if setup is not None:
+        setup(fr, case)
     rho_m, g, b = 2474.0 * 0.58, 9.81, W / 2
     tau_y = tau_ratio * rho_m * g * b
     fr.p_min = p_min_ratio * tau_y / math.sin(math.radians(30.0))
@@ -168,16 +171,19 @@ def test_slab_below_yield_holds(model):
 
 
 @pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="serial check")
-@pytest.mark.parametrize("tau_ratio, slides", [(0.5, True), (3.0, False)])
-def test_slab_slides_on_coulomb_walls(tau_ratio, slides):
-    """Coulomb wall friction (frictional.mu_wall, eq. C3) on the same slab: with mu_wall =
-    0.25 < sin(phi_f) = 0.5 the walls give way first, so the slab is a plug sliding on them
-    with a = g - 2 mu_wall p L_w / m (L_w = H + 5 mm the walls' height, m the slab's mass per
+@pytest.mark.parametrize("tau_ratio, mu_wall, slides",
+                         [(0.5, MU_WALL, True), (3.0, MU_WALL, False), (2.5, 0.05, True)])
+def test_slab_slides_on_coulomb_walls(tau_ratio, mu_wall, slides):
+    """Coulomb wall friction (frictional.mu_wall, eq. C3) on the same slab: with mu_wall <
+    sin(phi_f) = 0.5 the walls give way first, so the slab is a plug sliding on them with
+    a = g - 2 mu_wall p L_w / m (L_w = H + 5 mm the walls' height, m the slab's mass per
     depth) when its weight exceeds the walls' hold, and stays put when it does not (the
-    rate-independent law: no creep)."""
-    ts, ubar, mass, tau_y = _slab(tau_ratio, 140, "coulomb_wall")
+    rate-independent law: no creep).  The third case is a plug ten times stronger than its
+    walls: gamma = dev D(u) = 0 in it, and the iterations converge on the wall slip alone."""
+    ts, ubar, mass, tau_y = _slab(tau_ratio, 140, "coulomb_wall",
+                                  setup=lambda fr, case: setattr(fr, "mu_wall", mu_wall))
     p = tau_y / math.sin(math.radians(30.0))
-    hold = 2.0 * MU_WALL * p * (H + 0.005)
+    hold = 2.0 * mu_wall * p * (H + 0.005)
     a_ref = -(9.81 - hold / mass)
     i0, i1 = np.searchsorted(ts, 0.05), len(ts) - 1
     a = (ubar[i1] - ubar[i0]) / (ts[i1] - ts[i0])

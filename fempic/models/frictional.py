@@ -365,7 +365,14 @@ class PlasticALG2(_FrictionBase):
         s_b = max(0, 1 - mu_wall phi_b / (r_b |xi_b|)) xi_b,  xi_b = P_b u_b + mu_b / r_b,
         mu_b += r_b (P_b u_b - s_b).
     kappa = 1e3 r_b: the wall lets through 1e-3 of the normal velocity the bed would have
-    without it (the parcels' wall collisions take the rest).  Omitted: u = 0 there.
+    without it (the parcels' wall collisions take the rest).  Omitted: u = 0 there.  With
+    the wall the residuals and their scale are those of the augmented Lagrangian's norm, the
+    wall's terms weighed as the u-step weighs them: primal |dev D(u) - gamma|^2 + sum_b M_b
+    |P_b u_b - s_b|^2 / h, dual |change of gamma|^2 + sum_b M_b |change of s_b|^2 / h, scale
+    |dev D(u)|^2 + sum_b M_b |P_b u_b|^2 / h, in the stopping test and in the residual
+    balancing.  A rigid plug sliding on the walls has gamma = 0 = dev D(u): its convergence
+    is the slip's alone (without the wall's terms the balancing sees no dual residual, drives
+    r to its bound, and the slip converges too slowly to reach the plug's acceleration).
     """
 
     coefficients = (
@@ -520,7 +527,7 @@ class PlasticALG2(_FrictionBase):
         lam = self.lam.x.array.reshape(-1, gd, gd)
         u = self.u.x.array.reshape(-1, gd)
         n_own = self._n_own
-        sums, total = np.zeros(5), np.zeros(5)
+        sums, total = np.zeros(6), np.zeros(6)
         for it in range(1, self.max_it + 1):
             with b.localForm() as loc:
                 rhs = loc.array.reshape(-1, gd)
@@ -542,17 +549,20 @@ class PlasticALG2(_FrictionBase):
                                      self._vol, tau, gamma, lam, r, n_own, self.relaxation)
             sums[3:] = self._wall_step(rb, tau_w) if wall else 0.0
             comm.Allreduce(sums, total)
-            D2, res2, change2, w_res, w_ut = total
-            scale = self.tol ** 2 * max(D2, 1e-300)
-            done = res2 <= scale and change2 <= scale
-            if wall:            # the wall slip has converged too (relative, in its own norm)
-                done = done and w_res <= self.tol ** 2 * max(w_ut, 1e-300)
+            D2, res2, change2, w_res, w_ut, w_change = total
+            # the residuals and their scale in the augmented Lagrangian's own norm: the wall's
+            # terms weighed as the u-step weighs them (r_b = r / h on M_b against r on the
+            # cells).  A rigid plug sliding on the walls has gamma = 0 and dev D(u) = 0: its
+            # convergence is the wall slip's, on the scale of the slip
+            primal, dual = res2 + w_res / self.h, change2 + w_change / self.h
+            norm2 = max(D2 + w_ut / self.h, 1e-300)
+            done = primal <= self.tol ** 2 * norm2 and dual <= self.tol ** 2 * norm2
             if done:
                 break
             if self.penalty_balance > 0.0 and it % BALANCE_EVERY == 0 and it < self.max_it:
                 # residual balancing: the penalty follows the larger residual
-                f = (2.0 if res2 > self.penalty_balance ** 2 * change2 else
-                     0.5 if change2 > self.penalty_balance ** 2 * res2 else 1.0)
+                f = (2.0 if primal > self.penalty_balance ** 2 * dual else
+                     0.5 if dual > self.penalty_balance ** 2 * primal else 1.0)
                 scale = min(max(self._r_scale[0] * f, R_SCALE_RANGE[0]), R_SCALE_RANGE[1])
                 if scale != self._r_scale[0]:
                     self._r_scale[0] = scale
@@ -562,7 +572,7 @@ class PlasticALG2(_FrictionBase):
                     self._operator(self._a, rho_f, dt)
         self.iterations = it
         self.converged = bool(done)
-        self.residual = math.sqrt(max(res2, change2) / max(D2, 1e-300))
+        self.residual = math.sqrt(max(primal, dual) / norm2)
         return self.u, jw / rho_f[:, None]
 
 
@@ -678,10 +688,11 @@ def _rhs_cells(vdofs, dg, A, vol, gamma, lam, r, n_own, rhs):
 def _wall_nodes_step(u, wb, nb, Mb, tau_w, rb, sb, mub):
     """(C3) at the wall nodes b: u_t = P_b u_b, xi = u_t + mu_b / r_b, s_b = max(0, 1 - tau_w /
     (r_b |xi|)) xi, mu_b += r_b (u_t - s_b) (sb, mub updated in place); returns
-    sum_b M_b |u_t - s_b|^2 and sum_b M_b |u_t|^2."""
+    sum_b M_b |u_t - s_b|^2, sum_b M_b |u_t|^2 and sum_b M_b |s_b - s_b,old|^2 (the wall's
+    primal residual, its scale and its dual residual)."""
     gd = u.shape[1]
     ut = np.empty(gd)
-    res2 = ut2 = 0.0
+    res2 = ut2 = ch2 = 0.0
     for a in range(wb.shape[0]):
         node = wb[a]
         un = 0.0
@@ -693,13 +704,16 @@ def _wall_nodes_step(u, wb, nb, Mb, tau_w, rb, sb, mub):
             x = ut[i] + mub[a, i] / rb
             mag2 += x * x
         f = max(0.0, 1.0 - tau_w[a] / max(rb * np.sqrt(mag2), 1e-300))
-        r2 = t2 = 0.0
+        r2 = t2 = c2 = 0.0
         for i in range(gd):
-            sb[a, i] = f * (ut[i] + mub[a, i] / rb)
-            res = ut[i] - sb[a, i]
+            s_new = f * (ut[i] + mub[a, i] / rb)
+            c2 += (s_new - sb[a, i]) ** 2
+            sb[a, i] = s_new
+            res = ut[i] - s_new
             mub[a, i] += rb * res
             r2 += res * res
             t2 += ut[i] * ut[i]
         res2 += Mb[a] * r2
         ut2 += Mb[a] * t2
-    return res2, ut2
+        ch2 += Mb[a] * c2
+    return res2, ut2, ch2
