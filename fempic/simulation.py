@@ -20,7 +20,10 @@ One step, dt, in the order the data flows (paper eqs 1-9):
    square fluctuation for the estimated collision time.
    Optional model extension (``walls.mu_w`` > 0, fempic.models.wall_friction): Coulomb friction against
    the front and back walls of the quasi-2D gap acts on v* here, before the move, with the
-   previous step's granular pressure phi, so that a parcel it holds does not move;
+   previous step's granular pressure phi, so that a parcel it holds does not move; with
+   ``walls.wall_stress = "column"`` the column load (fempic.models.wall_friction, J1-J2) is
+   updated here, and with ``frictional.wall_stress = "column"`` it also bounds the normal
+   stress on the channel's walls in the frictional solve of step 6 (eq. C4);
 4. **move and walls**: x* = x + dt v*, reflections with r_n, r_t, exits counted, migration;
 5. **feed**: the silo tops up the feed band, with no more parcels than have left;
 6. **packing** (eq 9's gradient, implicit): the predicted, filtered eps* is projected (with
@@ -194,7 +197,7 @@ class Simulation:
         self.feed_comm = self._feed_group()
         # what the run reports about its own set-up (summary.json "notes"), and the column
         # load when the walls press with no more than it (walls.wall_stress = column)
-        self.notes, self.column_load = [], None
+        self.notes, self.column_load, self._wall_points = [], None, None
         fr = self.friction
         if fr is not None and fr.active and fr.wall_stress == "column":
             h = fr.column_bin or case.mesh.size
@@ -208,6 +211,9 @@ class Simulation:
             cl.solid = np.any([obstacle_mask(X + a * cl.dx, Y + b * cl.dy, case.obstacle)
                                for a in off for b in off], axis=0)
             self.column_load = cl
+            # the frictional solve's channel walls press with it too (frictional.wall_stress)
+            if getattr(self.frictional, "wall_stress", "phi") == "column":
+                self._wall_points = self.frictional.wall_points()
         elif fr is not None and fr.active:
             msg = lock_check(self.stress.tau, par.density, G, self.depth, fr.mu_w, par.eps_cp,
                              par.eps_feed, fr.janssen_k)
@@ -463,6 +469,9 @@ class Simulation:
             if self.column_load is not None:
                 self.column_load.update(p.x, p.volume())
                 tau_p, eps_w = self.column_load.pressing(p.x, tau_p, eps_p)
+                if self._wall_points is not None and len(self._wall_points):
+                    self.frictional.press_walls(self.column_load.at(self._wall_points),
+                                                self.friction.janssen_k)
             v_star = self.friction.apply(v_star, tau_p, eps_w, p.rho, D, dt)
         # what the parcels received from the gas this step, deposited where they were; the gas
         # feels -beta v_g + (beta v_p): drag implicit in the gas too

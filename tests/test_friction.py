@@ -290,3 +290,33 @@ def test_the_column_bins_are_a_length_of_the_bed_not_of_the_mesh():
         ref = t_inf * (1 - np.exp(-(top - y[net]) / lam))
         assert cl.edges[:, net] == pytest.approx(np.tile(ref, (cl.nx, 1)), rel=1e-9, abs=1e-9)
         assert np.all(cl.edges[:, ~net] == 0.0)
+
+
+def test_a_run_presses_the_channel_walls_with_no_more_than_the_column_load():
+    """frictional.wall_stress = column in the time loop (eq. C4): after a step, the Coulomb
+    wall condition's normal stress on every node of the channel's walls is min(phi,
+    sigma_J (n_y^2 + K n_x^2)), sigma_J the column load the same step computed at the node
+    (the column balance is checked against Janssen's closed form above), so on the side walls
+    mu_wall K sigma_J bounds the wall's yield stress; the model holds the bound on every wall
+    node and on no obstacle node."""
+    K = 0.7
+    case = load_case("demos/cases/cylinder_small.toml", OVERRIDES + [
+        "walls.wall_stress=column", f"walls.janssen_k={K}", "frictional.model=mu_i",
+        "frictional.no_slip=walls", "frictional.mu_wall=0.3", "frictional.wall_stress=column",
+        "packing.eps_sub=0.8", "particles.eps_init=0.55"])   # a contact network (J2)
+    sim = Simulation(case, comm=MPI.COMM_SELF)
+    fr = sim.frictional
+    pts = fr.wall_points()
+    assert len(pts) == fr._on_walls.sum() > 0
+    W = case.geometry.width
+    assert np.all(np.isclose(np.abs(pts[:, 0]), W / 2) | (pts[:, 1] <= 1e-12))
+    for _ in range(3):
+        sim.step()
+    sigma = sim.column_load.at(pts)
+    n = fr._nb[fr._on_walls]
+    bound = sigma * (n[:, 1] ** 2 + K * n[:, 0] ** 2)
+    assert np.all(np.isfinite(fr._cap)) and sigma.max() > 0.0
+    assert fr._cap[fr._on_walls] == pytest.approx(bound, rel=1e-12, abs=1e-12)
+    side = np.abs(n[:, 0]) > 0.99
+    yield_w = fr._wall_yield()[fr._on_walls]
+    assert np.all(yield_w[side] <= 0.3 * K * sigma[side] * (1 + 1e-12))

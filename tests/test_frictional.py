@@ -20,6 +20,7 @@ from fempic.fem import compat
 from fempic.case import CaseError, load_case
 from fempic.models.frictional import CoulombPlastic, SchaefferFriction
 from fempic.models.rheology import MuIRheology
+from fempic.models.wall_friction import ColumnLoad
 from fempic.fem.geometry import TAGS, create_domain
 from fempic.fem.locate import CellGeometry
 from fempic.fem.projection import Projector
@@ -96,12 +97,17 @@ MU_WALL = 0.25          # below sin(30 deg) = 0.5: the walls give way before the
 WALL_MODEL = lambda proj, ft: CoulombPlastic(proj, ft, TAGS, None, angle_deg=30.0,  # noqa: E731
                                              no_slip="walls", max_it=400, tol=1e-6,
                                              mu_wall=MU_WALL)
+# the same walls pressed by no more than the column load (frictional.wall_stress, eq. C4)
+COLUMN_WALL_MODEL = lambda proj, ft: CoulombPlastic(  # noqa: E731
+    proj, ft, TAGS, None, angle_deg=30.0, no_slip="walls", max_it=400, tol=1e-6,
+    mu_wall=MU_WALL, wall_stress="column")
 # mu(I) with mu_s = sin(30 deg): the same yield stress as the Coulomb models above, plus the
 # rate-dependent part (fempic.models.rheology), 1 mm beads
 MU_I = lambda proj, ft: MuIRheology(proj, ft, TAGS, None, mu_s=0.5, mu_2=0.8,  # noqa: E731
                                     no_slip="walls", max_it=200, tol=1e-6, diameter=1e-3,
                                     rho_p=2474.0)
-BUILD = {**MODELS, "coulomb_wall": WALL_MODEL, "mu_i": MU_I}
+BUILD = {**MODELS, "coulomb_wall": WALL_MODEL, "coulomb_column_wall": COLUMN_WALL_MODEL,
+         "mu_i": MU_I}
 
 
 def _slab(tau_ratio, steps, model="schaeffer", dt=5e-4, p_min_ratio=0.0, setup=None):
@@ -197,6 +203,61 @@ def test_slab_slides_on_coulomb_walls(tau_ratio, mu_wall, slides):
     else:
         assert hold > 9.81 * mass
         assert abs(ubar[-1]) < 1e-3 * 9.81 * ts[-1]       # a thousandth of a free fall
+
+
+@pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="serial check")
+def test_slab_on_coulomb_walls_pressed_by_the_column_load():
+    """frictional.wall_stress = column (eq. C4): the walls of the held slab above (phi holds
+    three times its weight) press with no more than K sigma_J, sigma_J the column load of
+    the gap's walls (fempic.models.wall_friction.ColumnLoad on the slab's uniform eps_p = 0.58,
+    lambda = D / (2 mu_w K) = 10 mm, K = 0.8).  Janssen's closed form, sigma_J(z) = rho_m g
+    lambda (1 - e^{-z / lambda}) at depth z below the top, gives the walls' hold over their
+    height L_w = H + 5 mm, 2 mu_wall K rho_m g lambda (L_w - lambda (1 - e^{-L_w / lambda})),
+    a sixth of the weight: the slab must slide as a plug with a = g - hold / m."""
+    K, lam, eps, rho_p = 0.8, 0.01, 0.58, 2474.0
+    top, bottom = H + 0.0025, -0.0025
+    L_w = top - bottom
+
+    def press(fr, case):
+        D = case.geometry.depth
+        cl = ColumnLoad((-W / 2, W / 2), (bottom, top), 0.0025, 0.0025, D, D / (2 * K * lam),
+                        K, rho_p, 9.81)
+        X, Y = cl.bin_centres()
+        cl.update(np.column_stack([X.ravel(), Y.ravel()]),
+                  np.full(X.size, eps * cl.dx * cl.dy * D))
+        fr.press_walls(cl.at(fr.wall_points()), K)
+
+    ts, ubar, mass, _ = _slab(3.0, 140, "coulomb_column_wall", setup=press)
+    rho_m = rho_p * eps
+    hold = 2.0 * MU_WALL * K * rho_m * 9.81 * lam * (L_w - lam * (1.0 - math.exp(-L_w / lam)))
+    a_ref = -(9.81 - hold / mass)
+    i0, i1 = np.searchsorted(ts, 0.05), len(ts) - 1
+    a = (ubar[i1] - ubar[i0]) / (ts[i1] - ts[i0])
+    print(f"\nslab on column-pressed walls, hold / weight = {hold / (9.81 * mass):.3f}: "
+          f"a = {a:.4f} m/s^2 (Janssen plug: {a_ref:.4f})")
+    assert 0.1 < hold / (9.81 * mass) < 0.5          # the bound acts: phi's walls hold 3 x
+    # 2 %, as for phi's walls above; the trapezoidal sum of the nodes' M_b sigma_J is within
+    # h^2 / 12 x rho_m g / (int sigma_J) ~ 1e-3 of the integral
+    assert a == pytest.approx(a_ref, rel=0.02)
+
+
+def test_column_pressed_walls_need_the_column_load():
+    """frictional.wall_stress = column is refused, naming the keys, without mu_wall, without
+    rough channel walls, or without the gap's column load (walls.wall_stress = column)."""
+    mu_i = ["frictional.model=mu_i", "frictional.wall_stress=column"]
+    column = ["walls.mu_w=0.3", "walls.wall_stress=column"]
+    with pytest.raises(CaseError, match=r'frictional\.wall_stress = "column" with '
+                       r"frictional\.mu_wall = omitted"):
+        load_case("demos/cases/cylinder_small.toml", mu_i + column
+                  + ["frictional.no_slip=obstacle+walls"])
+    with pytest.raises(CaseError, match=r'frictional\.no_slip = "obstacle"'):
+        load_case("demos/cases/cylinder_small.toml", mu_i + column + ["frictional.mu_wall=0.3"])
+    with pytest.raises(CaseError, match=r'walls\.wall_stress = "tau_p"'):
+        load_case("demos/cases/cylinder_small.toml", mu_i + [
+            "frictional.mu_wall=0.3", "frictional.no_slip=walls", "walls.mu_w=0.3"])
+    case = load_case("demos/cases/cylinder_small.toml", mu_i + column + [
+        "frictional.mu_wall=0.3", "frictional.no_slip=walls"])
+    assert case.frictional.coeffs["wall_stress"] == "column"
 
 
 @pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="serial check")

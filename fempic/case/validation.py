@@ -113,6 +113,14 @@ def cross_checks(case: Case) -> None:
         raise CaseError(f"walls.mu_w = {format_value(mu_w)} with geometry.dim = {g.dim}: "
                         "side-wall friction models the front/back walls of the quasi-2D gap; "
                         "allowed: walls.mu_w = 0 in 3D (the walls are in the mesh)")
+    fr = case.frictional.coeffs
+    if fr.get("wall_stress", "phi") == "column" and not (
+            mu_w and case.walls.coeffs.get("wall_stress") == "column"):
+        raise CaseError(f'frictional.wall_stress = "column" with walls.mu_w = '
+                        f"{format_value(mu_w)} and walls.wall_stress = "
+                        f"{format_value(case.walls.coeffs.get('wall_stress'))}: the channel's "
+                        "walls press with the column load of the gap's friction; allowed: "
+                        'walls.mu_w > 0 and walls.wall_stress = "column"')
     if not o.bin_width <= g.width:
         raise CaseError(f"observe.bin_width = {format_value(o.bin_width)}: must be <= "
                         f"geometry.width = {g.width:g} m")

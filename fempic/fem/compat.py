@@ -188,6 +188,12 @@ def cell_dofs(V):
     return np.asarray(V.dofmap.list.array).reshape(-1, V.dofmap.dof_layout.num_dofs)
 
 
+def node_coordinates(V):
+    """(num_nodes incl. ghosts, gdim) positions of V's nodes (one per block of a vector
+    space), in V's block order."""
+    return np.asarray(V.tabulate_dof_coordinates())[:, :V.mesh.geometry.dim].copy()
+
+
 def geometry_dofs(mesh):
     """(num_cells incl. ghosts, nodes_per_cell) indices into mesh.geometry.x."""
     imap = mesh.topology.index_map(mesh.topology.dim)

@@ -66,7 +66,8 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from fempic.fem import compat
-from fempic.registry import Coefficient, Model, declare
+from fempic.errors import CaseError
+from fempic.registry import Coefficient, Model, declare, format_value
 
 __all__ = ["FRICTIONAL", "NoFrictionalStress", "SchaefferFriction", "PlasticALG2",
            "CoulombPlastic", "NO_SLIP_CHOICES"]
@@ -373,6 +374,18 @@ class PlasticALG2(_FrictionBase):
     balancing.  A rigid plug sliding on the walls has gamma = 0 = dev D(u): its convergence
     is the slip's alone (without the wall's terms the balancing sees no dual residual, drives
     r to its bound, and the slip converges too slowly to reach the plug's acceleration).
+
+    ``wall_stress = "column"`` presses the channel's walls (the rough boundary ``walls``, not
+    the obstacle) with no more than the load their columns carry, as ``walls.wall_stress =
+    "column"`` presses the gap's walls (fempic.models.wall_friction, J1-J2): the normal stress
+    of (C3) at a wall node b is
+
+        phi_b -> min(phi_b, sigma_J,b (n_y,b^2 + K n_x,b^2)),                          (C4)
+
+    the normal traction n . S n of Janssen's stress state S = diag(K sigma_J, sigma_J)
+    (sigma_J the column load at the node, K = ``walls.janssen_k``): K sigma_J on a vertical
+    wall, sigma_J on a floor.  The simulation hands sigma_J to the model each step
+    (``press_walls``); the model knows nothing of the column balance.
     """
 
     coefficients = (
@@ -390,12 +403,32 @@ class PlasticALG2(_FrictionBase):
         Coefficient("mu_wall", None, "-", "Coulomb friction coefficient of the beads on the "
                     "rough boundaries (frictional.no_slip): they slide where the wall traction "
                     "reaches mu_wall phi (eq. C3); omitted: they stick (u = 0)", lo=0.0,
-                    lo_open=True))
+                    lo_open=True),
+        Coefficient("wall_stress", "phi", "-", "with mu_wall: what presses the beads on the "
+                    "channel's rough walls in (C3): phi, or column (no more than the Janssen "
+                    "stress of the column load, eq. C4; needs walls.wall_stress = column)",
+                    kind="str", choices=("phi", "column")))
+
+    @classmethod
+    def check_together(cls, coeffs):
+        """wall_stress = column bounds the normal stress of the Coulomb wall condition (C3) on
+        the channel's walls: it needs mu_wall and those walls rough."""
+        if coeffs.get("wall_stress", "phi") == "column" and (
+                coeffs.get("mu_wall") is None
+                or "walls" not in NO_SLIP_CHOICES[coeffs.get("no_slip", "obstacle")]):
+            mu_wall = coeffs.get("mu_wall")
+            raise CaseError(f'frictional.wall_stress = "column" with frictional.mu_wall = '
+                            f"{'omitted' if mu_wall is None else format_value(mu_wall)} and "
+                            "frictional.no_slip = "
+                            f"{format_value(coeffs.get('no_slip', 'obstacle'))}: the column load "
+                            "presses the channel's walls in the Coulomb wall condition (C3); "
+                            "allowed: frictional.mu_wall set and frictional.no_slip = walls or "
+                            "obstacle+walls")
 
     def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
                  mu_y=None, no_slip="obstacle", eps_min=0.0, max_it=30, tol=1e-3,
                  mu_wall=None, diameter=None, rho_p=None, relaxation=1.6, penalty_balance=2.0,
-                 balance_it=1, balance_tol=1e-2):
+                 balance_it=1, balance_tol=1e-2, wall_stress="phi"):
         super().__init__(proj, facet_tags, tags, interp, stress, petsc_options, mu_y,
                          no_slip, eps_min, diameter, rho_p, balance_it, balance_tol)
         c = self.all_coefficients()
@@ -406,6 +439,10 @@ class PlasticALG2(_FrictionBase):
                                                            penalty_balance)
         self.mu_wall = None if mu_wall is None else c["mu_wall"].check("frictional.mu_wall",
                                                                        mu_wall)
+        self.wall_stress = c["wall_stress"].check("frictional.wall_stress", wall_stress)
+        PlasticALG2.check_together({"wall_stress": self.wall_stress, "mu_wall": self.mu_wall,
+                                    "no_slip": self.no_slip})
+        self._walls_tag = tags["walls"]
         mesh, gd = self.mesh, self.gdim
         T0 = compat.tensor_space(mesh, 0, "DG")
         S0 = compat.scalar_space(mesh, 0, "DG")
@@ -441,6 +478,7 @@ class PlasticALG2(_FrictionBase):
         gd, mesh, V = self.gdim, self.mesh, self.V
         n_own = V.dofmap.index_map.size_local
         self._wb, self._Mb, self._nb = np.zeros(0, np.int32), np.zeros(0), np.zeros((0, gd))
+        self._on_walls = np.zeros(0, bool)
         if self._rough:
             ds = ufl.Measure("ds", domain=mesh, subdomain_data=self._facet_tags)
             d_rough = sum((ds(t) for t in self._rough[1:]), ds(self._rough[0]))
@@ -454,6 +492,17 @@ class PlasticALG2(_FrictionBase):
             self._wb = np.flatnonzero(M > 0).astype(np.int32)
             self._Mb = M[self._wb]
             self._nb = N[self._wb] / np.linalg.norm(N[self._wb], axis=1)[:, None]
+            # the nodes on the channel's walls (C4), and their positions
+            on_walls = np.zeros(n_own, bool)
+            if self._walls_tag in self._rough:
+                b = compat.assemble_vector(compat.form(
+                    ufl.inner(ufl.as_vector([1.0] + [0.0] * (gd - 1)), w)
+                    * ds(self._walls_tag)))
+                compat.ghost_update_add(b)
+                on_walls = b.array.reshape(-1, gd)[:n_own, 0] > 0
+            self._on_walls = on_walls[self._wb]
+        self._xb = compat.node_coordinates(V)[self._wb]
+        self._cap = np.full(len(self._wb), np.inf)      # the normal stress's bound (C4), Pa
         self._sb = np.zeros((len(self._wb), gd))
         self._mub = np.zeros((len(self._wb), gd))
         self._has_wall = mesh.comm.allreduce(len(self._wb)) > 0
@@ -470,12 +519,29 @@ class PlasticALG2(_FrictionBase):
                                     addv=PETSc.InsertMode.ADD_VALUES)
         A.assemble()        # collective: also on a rank without a node of the rough boundary
 
+    def wall_points(self):
+        """Positions ((n, gdim)) of this rank's nodes on the channel's rough walls, where
+        ``press_walls`` wants the column load (C4); none unless wall_stress = "column"."""
+        if self.wall_stress != "column":
+            return np.zeros((0, self.gdim))
+        return self._xb[self._on_walls]
+
+    def press_walls(self, sigma_j, janssen_k):
+        """(C4) Bound the normal stress of (C3) on the channel's walls for the next solves:
+        sigma_j the column load (Pa) at ``wall_points()``, janssen_k the ratio K of the
+        horizontal stress to it."""
+        n_y = self._nb[self._on_walls, 1]           # the vertical component (gravity along -y)
+        bound = np.asarray(sigma_j, float) * (n_y ** 2 + janssen_k * (1.0 - n_y ** 2))
+        self._cap[self._on_walls] = np.maximum(bound, 0.0)
+
     def _wall_yield(self):
-        """mu_wall phi_b at the wall nodes (phi of this step, in V's node order)."""
+        """mu_wall phi_b at the wall nodes (phi of this step, in V's node order), phi_b bounded
+        by the column load's stress where it presses the walls (C4)."""
         p = np.empty(self.proj.n_local)
         p[self.perm] = self.p.x.array
         pb = np.maximum(p[self._wb], 0.0)
-        return self.mu_wall * np.where(pb >= self.p_min, pb, 0.0)
+        pb = np.minimum(np.where(pb >= self.p_min, pb, 0.0), self._cap)
+        return self.mu_wall * pb
 
     def _wall_step(self, rb, tau_w):
         """The slip and multiplier updates of (C3) from the current u, tau_w the wall yield
@@ -587,10 +653,11 @@ class CoulombPlastic(PlasticALG2):
     def __init__(self, proj, facet_tags, tags, interp, stress=None, petsc_options=None,
                  angle_deg=25.0, no_slip="obstacle", eps_min=0.0, max_it=30, tol=1e-3,
                  mu_wall=None, diameter=None, rho_p=None, relaxation=1.6, penalty_balance=2.0,
-                 balance_it=1, balance_tol=1e-2):
+                 balance_it=1, balance_tol=1e-2, wall_stress="phi"):
         super().__init__(proj, facet_tags, tags, interp, stress, petsc_options,
                          _sin_angle(angle_deg), no_slip, eps_min, max_it, tol, mu_wall,
-                         diameter, rho_p, relaxation, penalty_balance, balance_it, balance_tol)
+                         diameter, rho_p, relaxation, penalty_balance, balance_it, balance_tol,
+                         wall_stress)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -80,7 +80,7 @@ class MuIRheology(PlasticALG2):
                  mu_s=math.tan(math.radians(20.9)), mu_2=math.tan(math.radians(32.8)),
                  I_0=0.279, no_slip="obstacle", eps_min=0.0, max_it=30, tol=1e-3,
                  mu_wall=None, diameter=None, rho_p=None, relaxation=1.6, penalty_balance=2.0,
-                 balance_it=1, balance_tol=1e-2):
+                 balance_it=1, balance_tol=1e-2, wall_stress="phi"):
         c = self.all_coefficients()
         mu_s = c["mu_s"].check("frictional.mu_s", mu_s)
         mu_2 = c["mu_2"].check("frictional.mu_2", mu_2)
@@ -91,11 +91,12 @@ class MuIRheology(PlasticALG2):
                 raise ValueError(f"frictional.model = mu_i needs {key} > 0 (got {val!r})")
         super().__init__(proj, facet_tags, tags, interp, stress, petsc_options, mu_s,
                          no_slip, eps_min, max_it, tol, mu_wall, diameter, rho_p, relaxation,
-                         penalty_balance, balance_it, balance_tol)
+                         penalty_balance, balance_it, balance_tol, wall_stress)
         self.mu_s, self.mu_2 = mu_s, mu_2
 
     @classmethod
     def check_together(cls, coeffs):
+        super().check_together(coeffs)
         mu_s, mu_2 = coeffs["mu_s"], coeffs["mu_2"]
         if not mu_2 > mu_s:
             raise CaseError(f"frictional.mu_2 = {mu_2!r}: must be > frictional.mu_s = "
