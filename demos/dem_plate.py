@@ -41,9 +41,9 @@ model).
 #   The two side walls are left to the parcels' restitution (traction-free in the frictional
 #   solve): their friction per unit volume, 2 mu p / W, is 13 times smaller than the gap
 #   walls' 2 mu p / T (W = 80 mm, T = 6 mm) at one pressure p. With them Coulomb walls too
-#   (`--set frictional.no_slip=obstacle+walls`) they press with the packing's phi, which
-#   does not fall where the bed arches over the slot, while the gap's walls press with the
-#   column load (`walls.wall_stress = column`): the flux halves (docs/paper-comparison.md).
+#   (`--set frictional.no_slip=obstacle+walls`, pressed by phi or, with
+#   `frictional.wall_stress = column`, by the column load) the flux halves in 4 mm cells:
+#   the two nodes where the floor meets the slot hold it back (docs/paper-comparison.md).
 #
 # Both runs print a note: with the paper's p_s, eq. 9's stress of the fed band (eps_p 0.55:
 # 333 Pa) exceeds the 135 Pa at which the gap's walls carry a bed's weight, so the band can hang

@@ -481,27 +481,24 @@ class PlasticALG2(_FrictionBase):
         self._on_walls = np.zeros(0, bool)
         if self._rough:
             ds = ufl.Measure("ds", domain=mesh, subdomain_data=self._facet_tags)
-            d_rough = sum((ds(t) for t in self._rough[1:]), ds(self._rough[0]))
             w = ufl.TestFunction(V)
-            vecs = []
-            for expr in (ufl.as_vector([1.0] + [0.0] * (gd - 1)), ufl.FacetNormal(mesh)):
-                b = compat.assemble_vector(compat.form(ufl.inner(expr, w) * d_rough))
+            e_x = ufl.as_vector([1.0] + [0.0] * (gd - 1))
+
+            def owned(expr, measure):
+                """int expr . psi_b over `measure` at the owned nodes, (n_own, gdim)."""
+                b = compat.assemble_vector(compat.form(ufl.inner(expr, w) * measure))
                 compat.ghost_update_add(b)
-                vecs.append(b.array.reshape(-1, gd)[:n_own].copy())
-            M, N = vecs[0][:, 0], vecs[1]
+                return b.array.reshape(-1, gd)[:n_own].copy()
+
+            d_rough = sum((ds(t) for t in self._rough[1:]), ds(self._rough[0]))
+            M, N = owned(e_x, d_rough)[:, 0], owned(ufl.FacetNormal(mesh), d_rough)
             self._wb = np.flatnonzero(M > 0).astype(np.int32)
             self._Mb = M[self._wb]
             self._nb = N[self._wb] / np.linalg.norm(N[self._wb], axis=1)[:, None]
-            # the nodes on the channel's walls (C4), and their positions
-            on_walls = np.zeros(n_own, bool)
-            if self._walls_tag in self._rough:
-                b = compat.assemble_vector(compat.form(
-                    ufl.inner(ufl.as_vector([1.0] + [0.0] * (gd - 1)), w)
-                    * ds(self._walls_tag)))
-                compat.ghost_update_add(b)
-                on_walls = b.array.reshape(-1, gd)[:n_own, 0] > 0
-            self._on_walls = on_walls[self._wb]
-        self._xb = compat.node_coordinates(V)[self._wb]
+            if self._walls_tag in self._rough:        # the nodes on the channel's walls (C4)
+                self._on_walls = owned(e_x, ds(self._walls_tag))[self._wb, 0] > 0
+            else:
+                self._on_walls = np.zeros(len(self._wb), bool)
         self._cap = np.full(len(self._wb), np.inf)      # the normal stress's bound (C4), Pa
         self._sb = np.zeros((len(self._wb), gd))
         self._mub = np.zeros((len(self._wb), gd))
@@ -524,7 +521,7 @@ class PlasticALG2(_FrictionBase):
         ``press_walls`` wants the column load (C4); none unless wall_stress = "column"."""
         if self.wall_stress != "column":
             return np.zeros((0, self.gdim))
-        return self._xb[self._on_walls]
+        return compat.node_coordinates(self.V)[self._wb[self._on_walls]]
 
     def press_walls(self, sigma_j, janssen_k):
         """(C4) Bound the normal stress of (C3) on the channel's walls for the next solves:
