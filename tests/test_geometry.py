@@ -107,6 +107,57 @@ def _facet_lengths(domain, tag):
     return list(b[mask] / a[mask] * 1.0) if mask.any() else []
 
 
+def _boundary_facet_ends(domain, name):
+    """(n, 2, 2) x-y coordinates of the two ends of each local facet tagged ``name`` (2D)."""
+    from fempic.fem.compat import facet_node_coordinates
+    return facet_node_coordinates(domain.mesh, domain.facets(name))[:, :, :2]
+
+
+@pytest.mark.parametrize("h_out", [0.001, 0.0005])
+def test_the_orifice_edges_are_refined_to_size_orifice(h_out):
+    """mesh.size_orifice grades the elements at the orifice's two edges down to it: every
+    outlet and wall facet that touches an edge is no longer than h_out up to gmsh's 1D sizing
+    (<= 20 % over, as at the obstacle), facets at the slot's centre keep mesh.size, and the
+    boundary stays exact."""
+    path = ROOT / "demos" / "cases" / "dem_plate.toml"
+    plain = load_case(path)
+    case = load_case(path, [f"mesh.size_orifice={h_out}"])
+    h, Wo, Ho = case.mesh.size, case.outlet.width, case.geometry.outlet_height
+    domain = create_domain(case)
+    corners = np.array([[-Wo / 2, -Ho], [Wo / 2, -Ho]])
+    longest_at_edge, centre = 0.0, []
+    for name in ("outlet", "walls"):
+        ends = _boundary_facet_ends(domain, name)
+        length = np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1)
+        touch = np.isclose(ends[:, :, None, :], corners[None, None], atol=1e-9 * h).all(-1)
+        at_edge = touch.any(axis=(1, 2))
+        longest_at_edge = max(longest_at_edge, length[at_edge].max(initial=0.0))
+        if name == "outlet":
+            centre += list(length[np.abs(ends.mean(axis=1)[:, 0]) < h])
+    comm = domain.mesh.comm
+    assert comm.allreduce(longest_at_edge, op=MPI.MAX) <= 1.2 * h_out
+    assert comm.allreduce(int(longest_at_edge > 0), op=MPI.SUM) >= 1  # both edges are meshed
+    # The grading reaches h at h_out + (h - h_out) / grow from an edge: 15-17.5 mm, inside the
+    # 32 mm slot's half width, so its centre keeps mesh.size (gmsh's sizing within 20 %)
+    centre = comm.allgather(centre)
+    assert min(sum(centre, [])) >= 0.8 * h
+    dx, ds = _measures(domain)
+    assert _integrate(1.0 * ds(TAGS["outlet"])) == pytest.approx(Wo, rel=1e-12)
+    assert _integrate(1.0 * dx) == pytest.approx(fluid_area(case), rel=1e-12)
+    # local: far fewer cells than meshing everything at h_out would take
+    cells = comm.allreduce(domain.mesh.topology.index_map(2).size_local, op=MPI.SUM)
+    base = create_domain(plain)
+    cells0 = comm.allreduce(base.mesh.topology.index_map(2).size_local, op=MPI.SUM)
+    assert cells0 < cells < 1.5 * cells0
+    assert gmsh_parameters(plain)["h_out"] == 0.0
+
+
+def test_size_orifice_refuses_an_outlet_without_edges():
+    with pytest.raises(CaseError, match=r"mesh\.size_orifice = 0\.001: an outlet as wide"):
+        load_case(SMALL, ["outlet.model=distributor", "outlet.width=0.04",
+                          "mesh.size_orifice=0.001"])
+
+
 def test_3d_coarse_volume_and_surfaces():
     """dim = 3 extrudes the plane over the depth: volume = plane area x D, tetrahedra."""
     over = ["mesh.size=0.005", "mesh.size_obstacle=0.0025"]
@@ -169,6 +220,7 @@ IMPOSSIBLE = [
     ("mesh.size=0.02", r"mesh\.size = 0\.02: must be <= geometry\.feed_height"),
     ("mesh.size_obstacle=0.006", r"mesh\.size_obstacle = 0\.006: must be <= obstacle\.size"),
     ("mesh.size_obstacle=0.003", r"mesh\.size_obstacle = 0\.003: must be <= mesh\.size"),
+    ("mesh.size_orifice=0.003", r"mesh\.size_orifice = 0\.003: must be 0 .*mesh\.size"),
 ]
 
 

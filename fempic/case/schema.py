@@ -68,6 +68,8 @@ class Mesh:
     what else uses them: the feed's columns, the field cell's default)."""
     size: float = _positive(0.00333, "m", "target element size away from the obstacle")
     size_obstacle: float = _positive(0.0015, "m", "element size at the obstacle")
+    size_orifice: float = _spec(0.0, "m", "element size at the orifice's two edges (graded "
+                                          "to mesh.size); 0: no refinement there", lo=0)
     file: str = _spec("", kind="str",
                       doc="a gmsh .msh file of this case's geometry (fempic mesh CASE -o "
                           "FILE.msh) whose cells are used instead of meshing at the run's "

@@ -145,7 +145,8 @@ def check_geometry(case: Case) -> None:
     Rules: every size positive; the orifice narrower than the channel; the obstacle inside
     the channel proper (0 <= y <= height) and clear of the side walls by at least one element
     (mesh.size_obstacle); element sizes no larger than the features they must resolve (the
-    widths and heights of the sections, the orifice, the obstacle size L).
+    widths and heights of the sections, the orifice, the obstacle size L); mesh.size_orifice 0
+    or at most mesh.size, and only on an orifice with edges.
     """
     g, o, m = case.geometry, case.obstacle, case.mesh
     W, H, Hf, Ho, Wo = g.width, g.height, g.feed_height, g.outlet_height, case.outlet.width
@@ -184,6 +185,14 @@ def check_geometry(case: Case) -> None:
                             f"{o.size:g} m (elements larger than the obstacle)")
     if h_obs > h:
         raise CaseError(f"mesh.size_obstacle = {h_obs!r}: must be <= mesh.size = {h:g} m")
+    h_out = m.size_orifice
+    if not (h_out >= 0 and math.isfinite(h_out)) or h_out > h:
+        raise CaseError(f"mesh.size_orifice = {h_out!r}: must be 0 (no refinement) or a length "
+                        f"in (0, mesh.size = {h:g}] m")
+    if h_out > 0 and Wo >= W:
+        raise CaseError(f"mesh.size_orifice = {h_out!r}: an outlet as wide as the channel "
+                        f"(outlet.width = {Wo:g} m = geometry.width) has no edges to refine; "
+                        "allowed: mesh.size_orifice = 0")
     for key, v in [("geometry.width", W), ("geometry.height", H),
                    ("geometry.feed_height", Hf), ("geometry.outlet_height", Ho),
                    ("outlet.width", Wo)]:
@@ -217,7 +226,7 @@ def check_study_keys(case: Case, keys: Sequence[str], what: str) -> None:
     if not case.mesh.file:
         return
     for key in keys:
-        sizes = key in ("mesh.size", "mesh.size_obstacle")
+        sizes = key in ("mesh.size", "mesh.size_obstacle", "mesh.size_orifice")
         if sizes or key.split(".", 1)[0] in ("geometry", "obstacle") or key == "outlet.width":
             why = ("the file's cells do not follow the element sizes" if sizes else
                    "the file holds one geometry, which the other values would not match")

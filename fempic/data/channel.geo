@@ -29,6 +29,7 @@ DefineConstant[
   T     = {0.004,   Name "Parameters/T"},      // plate thickness (along y), m
   h     = {0.00333, Name "Parameters/h"},      // element size away from the obstacle, m
   h_obs = {0.0015,  Name "Parameters/h_obs"},  // element size at the obstacle, m
+  h_out = {0,       Name "Parameters/h_out"},  // element size at the orifice's edges, m (0: h)
   grow  = {0.2,     Name "Parameters/grow"},   // element-size growth per unit distance
   dim   = {2,       Name "Parameters/dim"}     // 2: triangles in the x-y plane; 3: tetrahedra
 ];
@@ -89,12 +90,14 @@ inlet() = Curve In BoundingBox{-W/2 - eps, ymax - eps, -eps, W/2 + eps, ymax + e
 outlet() = Curve In BoundingBox{-Wo/2 - eps, ymin - eps, -eps, Wo/2 + eps, ymin + eps, eps};
 obst() = Curve In BoundingBox{-W/2 + eps, ymin + eps, -eps, W/2 - eps, ymax - eps, eps};
 
-// Element size: h_obs on the obstacle, growing linearly (rate `grow`) to h away from it.
+// Element size: h_obs on the obstacle and h_out at the orifice's two edges (if h_out > 0),
+// each growing linearly (rate `grow`) to h away from them.
 Mesh.MeshSizeExtendFromBoundary = 0;
 Mesh.MeshSizeFromPoints = 0;
 Mesh.MeshSizeFromCurvature = 0;
 Mesh.MeshSizeMax = h;
 Mesh.ElementOrder = 1;
+fields() = {};
 If (shape > 0)
   Field[1] = Distance;
   Field[1].CurvesList = {obst()};
@@ -105,7 +108,27 @@ If (shape > 0)
   Field[2].SizeMax = h;
   Field[2].DistMin = h_obs;
   Field[2].DistMax = h_obs + Max((h - h_obs) / grow, h_obs);
-  Background Field = 2;
+  fields() += {2};
+EndIf
+If (h_out > 0)
+  edges() = Point In BoundingBox{-Wo/2 - eps, ymin - eps, -eps, -Wo/2 + eps, ymin + eps, eps};
+  edges() += Point In BoundingBox{Wo/2 - eps, ymin - eps, -eps, Wo/2 + eps, ymin + eps, eps};
+  Field[3] = Distance;
+  Field[3].PointsList = {edges()};
+  Field[4] = Threshold;
+  Field[4].InField = 3;
+  Field[4].SizeMin = h_out;
+  Field[4].SizeMax = h;
+  Field[4].DistMin = h_out;
+  Field[4].DistMax = h_out + Max((h - h_out) / grow, h_out);
+  fields() += {4};
+EndIf
+If (#fields() == 1)
+  Background Field = fields(0);
+ElseIf (#fields() == 2)
+  Field[5] = Min;
+  Field[5].FieldsList = {fields()};
+  Background Field = 5;
 EndIf
 
 If (dim == 2)

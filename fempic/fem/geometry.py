@@ -56,6 +56,7 @@ def gmsh_parameters(case: Case) -> dict[str, float]:
         "shape": float(SHAPES[o.shape]), "L": float(o.size), "Yc": float(o.center_y),
         "T": float(o.thickness),
         "h": float(case.mesh.size), "h_obs": float(case.mesh.size_obstacle),
+        "h_out": float(case.mesh.size_orifice),
         "grow": GROWTH, "dim": float(g.dim),
     }
 

@@ -218,8 +218,8 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     the base run and its re-seed, when they exist elsewhere (``diagnose_causes``); free: the
     causes already set that every candidate may adjust along their measured responses
     (``_direction`` of the diagnosis that named them; Metric.with_free); resolution_check: a
-    factor F > 1: the base case is run once more with mesh.size / F and time.dt / F, and the
-    difference of the two runs, the model's own discretisation error, is a free direction of
+    factor F > 1: the base case is run once more with mesh.size / F (the obstacle's and the
+    orifice's sizes no coarser than that) and time.dt / F, and the difference of the two runs, the model's own discretisation error, is a free direction of
     the metric (no candidate is credited for what a finer model would change); window: the
     sample window of every run, as a whole factor F on the case's (`extended_case`), "auto"
     (F = ceil((s_sim / s_data)^2), at most max_window, s_sim the simulation's point noise
@@ -297,8 +297,10 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
             raise CaseError(f"--resolution-check {F!r}: must be a number > 1 (the finer run "
                             "has mesh.size / F and time.dt / F)")
         check_study_keys(case, ["mesh.size"], f"--resolution-check {F:g}")
-        fine_job = (apply_overrides(case, {"mesh.size": case.mesh.size / F,
-                                           "time.dt": case.time.dt / F}),
+        h = case.mesh.size / F   # the local sizes no coarser than it (the case stays valid)
+        fine_job = (apply_overrides(case, {
+            "mesh.size": h, "mesh.size_obstacle": min(case.mesh.size_obstacle, h),
+            "mesh.size_orifice": min(case.mesh.size_orifice, h), "time.dt": case.time.dt / F}),
                     runs_dir / f"base_finer_{F:g}")
         jobs.append(fine_job)
     cands = {n: q for n, q in cands.items() if n not in invalid}
