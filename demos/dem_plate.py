@@ -134,6 +134,35 @@ DEM = dict(m_dot=summ["G_far_slab"], k=summ["k_peak_over_farmean"],
            cavity_length=z_bottom - (summ["wake_void_z"] + 0.001))
 say(f"DEM: m_dot {DEM['m_dot']:.1f} kg/(m^2 s), k {DEM['k']:.2f}, cap at "
     f"{DEM['cap_v_frac']:.1%} of v_far, cavity {DEM['cavity_length'] * 1e3:.0f} mm")
+
+
+# How steady the discharge is: the standard deviation of m_dot over frames of duration tau
+# within the averaged time, relative to its mean. The DEM's from its weighed deletions
+# (results/timeseries.csv, a snapshot every 0.005 s, over its averaging time t >= 0.904 s);
+# a run's from its m_dot.csv frames within its sample window.
+def dem_swing(tau):
+    path = args.data / "results" / "timeseries.csv"
+    if not path.is_file():
+        return float("nan")
+    rows = [ln.split(",") for ln in path.read_text().splitlines()
+            if ln and not ln.startswith("#")]
+    head = [h.strip() for h in rows[0]]
+    data = np.array([[float(v) for v in r] for r in rows[1:]])
+    t, g = data[:, head.index("t_s")], data[:, head.index("G_deleted_kg_m2s")]
+    g = g[(t >= 0.904 - 1e-9) & np.isfinite(g)]
+    n = max(int(round(tau / 0.005)), 1)
+    frames = g[: len(g) // n * n].reshape(-1, n).mean(axis=1)
+    return float(frames.std() / frames.mean())
+
+
+def run_swing(run_dir, window):
+    data = np.loadtxt(run_dir / "m_dot.csv", delimiter=",", skiprows=2, ndmin=2)
+    t, g = data[:, 0], data[:, 1]
+    tau = float(t[1] - t[0]) if len(t) > 1 else float(t[0])
+    frames = g[t - tau >= window[0] - 1e-9]
+    swing = float(frames.std() / frames.mean()) if len(frames) > 1 and frames.mean() > 0 \
+        else float("nan")
+    return swing, tau
 # -
 
 # ## The runs
@@ -178,6 +207,9 @@ for name in models:
                                               for ln in cmp["lines"]},
             wall_time_s=s["wall_time_s"], quasi_steady=s["quasi_steady"].get("reached"),
             notes=s.get("notes", []))
+        results[name]["swing"], tau = run_swing(args.out / name, s["sampling_window"])
+        DEM["swing"] = dem_swing(tau)
+        DEM["swing_frame_s"] = tau
         for note in s.get("notes", []):     # what the run says about its own set-up
             print(f"note ({name}): {note}")
 # -
@@ -190,26 +222,31 @@ for name in models:
 # +
 if comm.rank == 0:
     lines = sorted({y for r in results.values() for y in r["delta_lines"]})
-    head = (f"{'':8} {'m_dot':>7} {'vs DEM':>7} {'k':>6} {'cap/v_far':>9} {'cavity mm':>9} "
-            + " ".join(f"{'D@' + format(y, '.3f'):>8}" for y in lines))
+    head = (f"{'':8} {'m_dot':>7} {'vs DEM':>7} {'swing':>6} {'k':>6} {'cap/v_far':>9} "
+            f"{'cavity mm':>9} " + " ".join(f"{'D@' + format(y, '.3f'):>8}" for y in lines))
     print("\n" + head)
-    print(f"{'DEM':8} {DEM['m_dot']:7.1f} {'':>7} {DEM['k']:6.2f} {DEM['cap_v_frac']:9.3f} "
-          f"{DEM['cavity_length'] * 1e3:9.1f}")
-    csv = ["model,m_dot,m_dot_rel,k,cap_v_frac,cavity_length,delta,"
+    print(f"{'DEM':8} {DEM['m_dot']:7.1f} {'':>7} {DEM['swing']:6.0%} {DEM['k']:6.2f} "
+          f"{DEM['cap_v_frac']:9.3f} {DEM['cavity_length'] * 1e3:9.1f}")
+    csv = ["model,m_dot,m_dot_rel,swing,k,cap_v_frac,cavity_length,delta,"
            + ",".join(f"delta_z{y:.3f}" for y in lines)]
+    csv.append(f"DEM,{DEM['m_dot']:.6g},0,{DEM['swing']:.4g},{DEM['k']:.4g},"
+               f"{DEM['cap_v_frac']:.4g},{DEM['cavity_length']:.4g},,"
+               + ",".join("" for y in lines))
     for name, r in results.items():
         rel = r["m_dot"] / DEM["m_dot"] - 1
-        print(f"{name:8} {r['m_dot']:7.1f} {rel:+7.0%} {r['k']:6.2f} {r['cap_v_frac']:9.3f} "
-              f"{r['cavity_length'] * 1e3:9.1f} "
+        print(f"{name:8} {r['m_dot']:7.1f} {rel:+7.0%} {r['swing']:6.0%} {r['k']:6.2f} "
+              f"{r['cap_v_frac']:9.3f} {r['cavity_length'] * 1e3:9.1f} "
               + " ".join(f"{r['delta_lines'].get(y, np.nan):8.1%}" for y in lines))
-        csv.append(f"{name},{r['m_dot']:.6g},{rel:.4g},{r['k']:.4g},{r['cap_v_frac']:.4g},"
-                   f"{r['cavity_length']:.4g},{r['delta']:.4g},"
+        csv.append(f"{name},{r['m_dot']:.6g},{rel:.4g},{r['swing']:.4g},{r['k']:.4g},"
+                   f"{r['cap_v_frac']:.4g},{r['cavity_length']:.4g},{r['delta']:.4g},"
                    + ",".join(f"{r['delta_lines'].get(y, np.nan):.4g}" for y in lines))
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "dem_plate.csv").write_text("\n".join(csv) + "\n")
     (args.out / "dem_plate.json").write_text(json.dumps(dict(dem=DEM, models=results),
                                                         indent=1, allow_nan=True))
-    print("(D@z: Delta, eq. 13, on the DEM's line at height z)")
+    print(f"(swing: the standard deviation of m_dot over {DEM['swing_frame_s']:g} s frames "
+          "within the averaged time, over its mean; D@z: Delta, eq. 13, on the DEM's line at "
+          "height z)")
 # -
 
 # ## The profiles

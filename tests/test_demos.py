@@ -157,4 +157,8 @@ def test_dem_plate_demo(tmp_path):
     assert rep["dem"]["k"] == pytest.approx(1.77, abs=0.005)
     assert set(rep["models"]) == {"paper", "mu_i"}
     assert (out / "dem_plate.png").stat().st_size > 0
-    assert len((out / "dem_plate.csv").read_text().splitlines()) == 3
+    rows = (out / "dem_plate.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["DEM", "paper", "mu_i"]
+    # the DEM's discharge is steady: over its 0.005 s snapshots the weighed flux scatters by
+    # ~10-20 % (about 50 beads a snapshot, Poisson ~14 %), far below a stop-and-go's 100 %
+    assert 0.02 < rep["dem"]["swing"] < 0.3
