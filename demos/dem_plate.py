@@ -43,7 +43,10 @@ model).
 #   walls' 2 mu p / T (W = 80 mm, T = 6 mm) at one pressure p. With them Coulomb walls too
 #   (`--set frictional.no_slip=obstacle+walls`, pressed by phi or, with
 #   `frictional.wall_stress = column`, by the column load) the flux halves in 4 mm cells:
-#   the two nodes where the floor meets the slot hold it back (docs/paper-comparison.md).
+#   the two nodes where the floor meets the slot hold it back. Cells refined at the slot's
+#   edges (`--set mesh.size_orifice=0.001`) bring it to -9 to -15 %, but 0.5 mm edges to
+#   -36 %, and with a Coulomb floor the discharge stops and goes: the `swing` column below
+#   (docs/paper-comparison.md).
 #
 # Both runs print a note: with the paper's p_s, eq. 9's stress of the fed band (eps_p 0.55:
 # 333 Pa) exceeds the 135 Pa at which the gap's walls carry a bed's weight, so the band can hang
