@@ -102,3 +102,35 @@ def test_the_granular_rheology_with_side_wall_friction_discharges_by_beverloos_l
           f"{_h_tot(ct):.2f} m), {rw['m_dot']:.1f} (W 16 mm): m_dot ~ W^{a:.3f} H^{b:.3f}")
     assert a == pytest.approx(1.5, abs=0.15)
     assert abs(b) < 0.1
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="the frictional yield stress mu_s phi is a given field "
+                   "(eq. 9's phi of the step), not the arch's own mean stress: a Bingham "
+                   "material, which arches over the orifice (docs/paper-comparison.md, "
+                   "'The mu(I) discharge swings')")
+def test_a_cohesionless_bed_between_coulomb_walls_does_not_arch_over_the_orifice(discharge,
+                                                                                tmp_path):
+    """The mu(I) bed of the Beverloo test with every wall of the silo a Coulomb wall as well
+    (frictional.no_slip = walls, mu_wall = mu_w = 0.3, pressed by no more than the column load:
+    C4) must still discharge.  A cohesionless material has no unconfined strength and cannot
+    arch over an opening (Jenike's critical width is proportional to that strength); glass beads
+    clog only through orifices below ~5 bead diameters (To, Lai & Pak, PRL 86, 71, 2001), and
+    this one is 75.  Beverloo's law for a flat-bottomed silo has no wall-friction term: the
+    flow leaves through the funnel between the stagnant corners either way.  Reference: the
+    same bed with traction-free silo walls (the Beverloo test's base run, 32.3 kg/(m^2 s)).
+    Tolerance: half of it; the DEM pair of the plate channel (tests/data) changes its flux by a
+    factor 1.48 between frictionless and mu = 0.3 gap walls, so walls as rough as the beads
+    move a discharge by less than 2.  Measured: the bed arches within 0.1 s and stops (m_dot
+    below 1 over 0.1-0.3 s), also with the orifice's edges refined to 0.5 mm, in 1.25 mm cells,
+    with the yield pressure capped at or replaced by the column load and in one balance."""
+    c0, r0 = discharge["base_mui"]
+    rough = apply_overrides(c0, {"walls.wall_stress": "column", "frictional.no_slip": "walls",
+                                 "frictional.mu_wall": MU_W, "frictional.wall_stress": "column",
+                                 "time.end": 0.3, "time.sample_window": 0.2})
+    r = run_many([(rough, tmp_path / "rough")], log=lambda s: None)[0]
+    if r["lost_kg"] != 0:      # not the expected failure: the xfail takes AssertionError only
+        raise RuntimeError(f"the run lost {r['lost_kg']} kg")
+    print(f"\nmu(I), Coulomb silo walls: m_dot {r['m_dot']:.2f} against {r0['m_dot']:.1f} with "
+          "traction-free walls")
+    assert r["m_dot"] > 0.5 * r0["m_dot"]
