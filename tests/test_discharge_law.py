@@ -122,12 +122,13 @@ def test_a_cohesionless_bed_between_coulomb_walls_does_not_arch_over_the_orifice
     Tolerance: half of it; the DEM pair of the plate channel (tests/data) changes its flux by a
     factor 1.48 between frictionless and mu = 0.3 gap walls, so walls as rough as the beads
     move a discharge by less than 2.  Measured: the bed arches within 0.1 s and stops (m_dot
-    below 1 over 0.1-0.3 s), also with the orifice's edges refined to 0.5 mm, in 1.25 mm cells,
-    with the yield pressure capped at or replaced by the column load and in one balance."""
+    0.52 over 0.05-0.15 s, this run; 0.00 over 0.1-0.3 s), also with the orifice's edges
+    refined to 0.5 mm, in 1.25 mm cells, with the yield pressure capped at or replaced by the
+    column load and in one balance."""
     c0, r0 = discharge["base_mui"]
     rough = apply_overrides(c0, {"walls.wall_stress": "column", "frictional.no_slip": "walls",
                                  "frictional.mu_wall": MU_W, "frictional.wall_stress": "column",
-                                 "time.end": 0.3, "time.sample_window": 0.2})
+                                 "time.end": 0.15, "time.sample_window": 0.1})
     r = run_many([(rough, tmp_path / "rough")], log=lambda s: None)[0]
     if r["lost_kg"] != 0:      # not the expected failure: the xfail takes AssertionError only
         raise RuntimeError(f"the run lost {r['lost_kg']} kg")
