@@ -219,8 +219,9 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     causes already set that every candidate may adjust along their measured responses
     (``_direction`` of the diagnosis that named them; Metric.with_free); resolution_check: a
     factor F > 1: the base case is run once more with mesh.size / F (the obstacle's and the
-    orifice's sizes no coarser than that) and time.dt / F, and the difference of the two runs, the model's own discretisation error, is a free direction of
-    the metric (no candidate is credited for what a finer model would change); window: the
+    orifice's sizes no coarser than that) and time.dt / F, and the difference of the two runs,
+    the model's own discretisation error, is a free direction of the metric (no candidate is
+    credited for what a finer model would change); window: the
     sample window of every run, as a whole factor F on the case's (`extended_case`), "auto"
     (F = ceil((s_sim / s_data)^2), at most max_window, s_sim the simulation's point noise
     measured on the base and its re-seed: what brings a stationary noise, which falls as
