@@ -143,18 +143,26 @@ say(f"DEM: m_dot {DEM['m_dot']:.1f} kg/(m^2 s), k {DEM['k']:.2f}, cap at "
 # within the averaged time, relative to its mean. The DEM's from its weighed deletions
 # (results/timeseries.csv, a snapshot every 0.005 s, over its averaging time t >= 0.904 s);
 # a run's from its m_dot.csv frames within its sample window.
-def dem_swing(tau):
-    path = args.data / "results" / "timeseries.csv"
+def _dem_flux(path):
+    """The DEM's weighed flux per snapshot over its averaging time (None without the file)."""
     if not path.is_file():
-        return float("nan")
+        return None
     rows = [ln.split(",") for ln in path.read_text().splitlines()
             if ln and not ln.startswith("#")]
     head = [h.strip() for h in rows[0]]
     data = np.array([[float(v) for v in r] for r in rows[1:]])
     t, g = data[:, head.index("t_s")], data[:, head.index("G_deleted_kg_m2s")]
-    g = g[(t >= 0.904 - 1e-9) & np.isfinite(g)]
+    return g[(t >= 0.904 - 1e-9) & np.isfinite(g)]
+
+
+DEM_FLUX = _dem_flux(args.data / "results" / "timeseries.csv")
+
+
+def dem_swing(tau):
+    if DEM_FLUX is None:
+        return float("nan")
     n = max(int(round(tau / 0.005)), 1)
-    frames = g[: len(g) // n * n].reshape(-1, n).mean(axis=1)
+    frames = DEM_FLUX[: len(DEM_FLUX) // n * n].reshape(-1, n).mean(axis=1)
     return float(frames.std() / frames.mean())
 
 
@@ -210,9 +218,8 @@ for name in models:
                                               for ln in cmp["lines"]},
             wall_time_s=s["wall_time_s"], quasi_steady=s["quasi_steady"].get("reached"),
             notes=s.get("notes", []))
-        results[name]["swing"], tau = run_swing(args.out / name, s["sampling_window"])
-        DEM["swing"] = dem_swing(tau)
-        DEM["swing_frame_s"] = tau
+        results[name]["swing"], results[name]["swing_frame_s"] = run_swing(
+            args.out / name, s["sampling_window"])
         for note in s.get("notes", []):     # what the run says about its own set-up
             print(f"note ({name}): {note}")
 # -
@@ -224,6 +231,9 @@ for name in models:
 
 # +
 if comm.rank == 0:
+    # the DEM's swing over frames as long as the runs' (every model runs the case's times)
+    DEM["swing_frame_s"] = next(iter(results.values()))["swing_frame_s"]
+    DEM["swing"] = dem_swing(DEM["swing_frame_s"])
     lines = sorted({y for r in results.values() for y in r["delta_lines"]})
     head = (f"{'':8} {'m_dot':>7} {'vs DEM':>7} {'swing':>6} {'k':>6} {'cap/v_far':>9} "
             f"{'cavity mm':>9} " + " ".join(f"{'D@' + format(y, '.3f'):>8}" for y in lines))
