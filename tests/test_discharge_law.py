@@ -92,7 +92,11 @@ def test_the_granular_rheology_with_side_wall_friction_discharges_by_beverloos_l
     Torricelli's a = 1, b = 1/2 (the frictionless bed above) lie 3.3 and 5 tolerances away.
     Not tested: the flat-bottomed silo's stagnant corners; at the floor the corner nodes move
     at 4-10 % of the speed above the orifice (0.003-0.008 against 0.075 m/s), 15-35 % of the
-    bed's speed 40 mm up: they creep (docs/paper-comparison.md)."""
+    bed's speed 40 mm up: they creep (docs/paper-comparison.md).  The law holds at eq. 9's
+    shipped p_s = 100 Pa and in these 0.8 s runs only: benchmarks/discharge_law_stiffness.py
+    measures a = 1.88 over 2 s runs at p_s = 100 and W^2.2 H^2.0-2.1 at p_s = 10 and 1 Pa,
+    where eq. 9 leaves a dilated, sheared stream no pressure (docs/paper-comparison.md, "The
+    mu(I) silo against eq. 9's stiffness")."""
     (c0, r0), (ct, rt), (cw, rw) = (discharge[k] for k in ("base_mui", "tall_mui", "wide_mui"))
     for r in (r0, rt, rw):
         assert r["lost_kg"] == 0 and r["quasi_steady"], r

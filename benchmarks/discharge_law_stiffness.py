@@ -1,0 +1,85 @@
+"""The mu(I) silo's discharge law against the stiffness of eq. 9: Beverloo's exponents of
+tests/test_discharge_law.py's granular bed (frictional.model = mu_i, walls.mu_w = 0.3, no
+obstacle) measured at several stress.p_s.
+
+Eq. 9's p_s is the regularisation of the packing constraint eps_p <= eps_cp (beads are rigid:
+the limit p_s -> 0 is the hard constraint), and the rheology's yield stress is mu_s phi with
+phi = tau_p of the step.  A result of the rheology should therefore not depend on p_s once it
+is small; this benchmark measures whether the silo's m_dot ~ W^a H^b does.  Per p_s: fill
+heights H_tot = 0.07 and 0.17 m at W = 8 mm, and W = 8 and 16 mm at H_tot = 0.07 m, each run
+`--end` seconds with the last `--window` averaged (the test's 0.8 s and 0.6 s reach a steady
+flux at p_s = 100 but not below it: at p_s = 10 the short silo's flux settles only after
+~0.8 s).
+
+    python benchmarks/discharge_law_stiffness.py [--p-s 100,10,1] [--end 2.0] [--window 1.0]
+                                                 [--out DIR]
+
+Prints one line per p_s, then one JSON object on the last line.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+SMALL = Path(__file__).resolve().parents[1] / "demos" / "cases" / "cylinder_small.toml"
+H_TALL = 0.15         # geometry.height of the tall silo (H_tot 0.17 m against 0.07 m)
+W_WIDE = 0.016        # outlet.width of the wide one (against 8 mm)
+
+
+def granular_silo(p_s, end, window):
+    """tests/test_discharge_law.py's mu(I) silo with stress.p_s = p_s and a longer run."""
+    from fempic.case import apply_overrides, load_case
+    base = load_case(SMALL, ["obstacle.shape=none", "geometry.height=0.05",
+                             "observe.lines_y=[0.03]"])
+    return apply_overrides(base, {"frictional.model": "mu_i", "packing.eps_sub": 0.8,
+                                  "walls.mu_w": 0.3, "stress.p_s": p_s, "time.end": end,
+                                  "time.sample_window": window})
+
+
+def h_tot(case):
+    g = case.geometry
+    return g.height + g.feed_height + g.outlet_height
+
+
+def main(argv=None):
+    from fempic.case import apply_overrides
+    from fempic.study.runner import run_many
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--p-s", default="100,10,1", help="stress.p_s values (Pa), comma-separated")
+    ap.add_argument("--end", type=float, default=2.0, help="time.end of every run (s)")
+    ap.add_argument("--window", type=float, default=1.0, help="time.sample_window (s)")
+    ap.add_argument("--out", type=Path, default=Path("results/discharge_law_stiffness"))
+    args = ap.parse_args(argv)
+    values = [float(v) for v in args.p_s.split(",")]
+    variants = {"base": {}, "tall": {"geometry.height": H_TALL}, "wide": {"outlet.width": W_WIDE}}
+    jobs, keys = [], []
+    for p_s in values:
+        c = granular_silo(p_s, args.end, args.window)
+        for k, v in variants.items():
+            jobs.append((apply_overrides(c, v), args.out / f"p_s_{p_s:g}" / k))
+            keys.append((p_s, k))
+    res = run_many(jobs, log=print, reuse=True)
+    rows = {}
+    for (p_s, k), (case, _), r in zip(keys, jobs, res):
+        if r["lost_kg"] != 0:
+            raise SystemExit(f"p_s = {p_s:g}, {k}: the run lost {r['lost_kg']} kg")
+        rows.setdefault(p_s, {})[k] = dict(m_dot=r["m_dot"], m_dot_err=r["m_dot_err"],
+                                           quasi_steady=r["quasi_steady"], h_tot=h_tot(case),
+                                           outlet_width=case.outlet.width)
+    out = []
+    for p_s, row in rows.items():
+        b0, t, w = row["base"], row["tall"], row["wide"]
+        b = math.log(t["m_dot"] / b0["m_dot"]) / math.log(t["h_tot"] / b0["h_tot"])
+        a = math.log(w["m_dot"] / b0["m_dot"]) / math.log(w["outlet_width"] / b0["outlet_width"])
+        out.append(dict(p_s=p_s, a=a, b=b, runs=row))
+        print(f"p_s = {p_s:g} Pa: m_dot {b0['m_dot']:.1f} (H_tot {b0['h_tot']:.2f} m, W 8 mm), "
+              f"{t['m_dot']:.1f} (H_tot {t['h_tot']:.2f} m), {w['m_dot']:.1f} (W 16 mm): "
+              f"a = {a:.2f}, b = {b:.2f} (Beverloo 1.5, 0)", flush=True)
+    print(json.dumps({"benchmark": "discharge_law_stiffness", "end": args.end,
+                      "window": args.window, "rows": out}))
+
+
+if __name__ == "__main__":
+    main()
