@@ -12,7 +12,10 @@ flux at p_s = 100 but not below it: at p_s = 10 the short silo's flux settles on
 ~0.8 s).
 
     python benchmarks/discharge_law_stiffness.py [--p-s 100,10,1] [--end 2.0] [--window 1.0]
-                                                 [--out DIR]
+                                                 [--set KEY=VALUE ...] [--out DIR]
+
+`--set` changes the silo for every p_s (e.g. `--set walls.wall_stress=column --set
+walls.column_bin=0.004`: the front/back walls pressed by the column load, J1-J2).
 
 Prints one line per p_s, then one JSON object on the last line.
 """
@@ -28,14 +31,16 @@ H_TALL = 0.15         # geometry.height of the tall silo (H_tot 0.17 m against 0
 W_WIDE = 0.016        # outlet.width of the wide one (against 8 mm)
 
 
-def granular_silo(p_s, end, window):
-    """tests/test_discharge_law.py's mu(I) silo with stress.p_s = p_s and a longer run."""
+def granular_silo(p_s, end, window, sets=()):
+    """tests/test_discharge_law.py's mu(I) silo with stress.p_s = p_s, a longer run and the
+    `--set` strings sets."""
     from fempic.case import apply_overrides, load_case
     base = load_case(SMALL, ["obstacle.shape=none", "geometry.height=0.05",
                              "observe.lines_y=[0.03]"])
-    return apply_overrides(base, {"frictional.model": "mu_i", "packing.eps_sub": 0.8,
+    silo = apply_overrides(base, {"frictional.model": "mu_i", "packing.eps_sub": 0.8,
                                   "walls.mu_w": 0.3, "stress.p_s": p_s, "time.end": end,
                                   "time.sample_window": window})
+    return apply_overrides(silo, list(sets)) if sets else silo
 
 
 def h_tot(case):
@@ -50,13 +55,15 @@ def main(argv=None):
     ap.add_argument("--p-s", default="100,10,1", help="stress.p_s values (Pa), comma-separated")
     ap.add_argument("--end", type=float, default=2.0, help="time.end of every run (s)")
     ap.add_argument("--window", type=float, default=1.0, help="time.sample_window (s)")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="a case key for every run, as fempic run --set")
     ap.add_argument("--out", type=Path, default=Path("results/discharge_law_stiffness"))
     args = ap.parse_args(argv)
     values = [float(v) for v in args.p_s.split(",")]
     variants = {"base": {}, "tall": {"geometry.height": H_TALL}, "wide": {"outlet.width": W_WIDE}}
     jobs, keys = [], []
     for p_s in values:
-        c = granular_silo(p_s, args.end, args.window)
+        c = granular_silo(p_s, args.end, args.window, args.sets)
         for k, v in variants.items():
             jobs.append((apply_overrides(c, v), args.out / f"p_s_{p_s:g}" / k))
             keys.append((p_s, k))
@@ -78,7 +85,7 @@ def main(argv=None):
               f"{t['m_dot']:.1f} (H_tot {t['h_tot']:.2f} m), {w['m_dot']:.1f} (W 16 mm): "
               f"a = {a:.2f}, b = {b:.2f} (Beverloo 1.5, 0)", flush=True)
     print(json.dumps({"benchmark": "discharge_law_stiffness", "end": args.end,
-                      "window": args.window, "rows": out}))
+                      "window": args.window, "set": args.sets, "rows": out}))
 
 
 if __name__ == "__main__":

@@ -65,12 +65,20 @@ def _h_tot(case):
     return g.height + g.feed_height + g.outlet_height
 
 
-def test_frictionless_bed_drains_like_a_liquid(discharge):
-    (c0, r0), (ct, rt), (cw, rw) = (discharge[k] for k in ("base", "tall", "wide"))
-    for r in (r0, rt, rw):
+def _exponents(discharge, keys):
+    """a and b of m_dot ~ W^a H^b from the (base, tall, wide) runs named by keys, each checked
+    to have lost nothing and reached a quasi-steady flux; and the three (case, result) pairs."""
+    runs = [discharge[k] for k in keys]
+    for _, r in runs:
         assert r["lost_kg"] == 0 and r["quasi_steady"], r
+    (c0, r0), (ct, rt), (cw, rw) = runs
     b = math.log(rt["m_dot"] / r0["m_dot"]) / math.log(_h_tot(ct) / _h_tot(c0))
     a = math.log(rw["m_dot"] / r0["m_dot"]) / math.log(cw.outlet.width / c0.outlet.width)
+    return a, b, runs
+
+
+def test_frictionless_bed_drains_like_a_liquid(discharge):
+    a, b, ((c0, r0), (ct, rt), (cw, rw)) = _exponents(discharge, ("base", "tall", "wide"))
     print(f"\ndischarge law: m_dot {r0['m_dot']:.1f} (H_tot {_h_tot(c0):.2f} m, W 8 mm), "
           f"{rt['m_dot']:.1f} (H_tot {_h_tot(ct):.2f} m), {rw['m_dot']:.1f} (W 16 mm, H_tot "
           f"{_h_tot(cw):.2f} m): "
@@ -97,11 +105,8 @@ def test_the_granular_rheology_with_side_wall_friction_discharges_by_beverloos_l
     measures a = 1.88 over 2 s runs at p_s = 100 and W^2.2 H^2.0-2.1 at p_s = 10 and 1 Pa,
     where eq. 9 leaves a dilated, sheared stream no pressure (docs/paper-comparison.md, "The
     mu(I) silo against eq. 9's stiffness")."""
-    (c0, r0), (ct, rt), (cw, rw) = (discharge[k] for k in ("base_mui", "tall_mui", "wide_mui"))
-    for r in (r0, rt, rw):
-        assert r["lost_kg"] == 0 and r["quasi_steady"], r
-    b = math.log(rt["m_dot"] / r0["m_dot"]) / math.log(_h_tot(ct) / _h_tot(c0))
-    a = math.log(rw["m_dot"] / r0["m_dot"]) / math.log(cw.outlet.width / c0.outlet.width)
+    a, b, ((c0, r0), (ct, rt), (cw, rw)) = _exponents(discharge,
+                                                       ("base_mui", "tall_mui", "wide_mui"))
     print(f"\nmu(I) and mu_w = {MU_W}: m_dot {r0['m_dot']:.1f}, {rt['m_dot']:.1f} (H_tot "
           f"{_h_tot(ct):.2f} m), {rw['m_dot']:.1f} (W 16 mm): m_dot ~ W^{a:.3f} H^{b:.3f}")
     assert a == pytest.approx(1.5, abs=0.15)
