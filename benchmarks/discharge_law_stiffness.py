@@ -50,6 +50,7 @@ def h_tot(case):
 
 def main(argv=None):
     from fempic.case import apply_overrides
+    from fempic.errors import CaseError
     from fempic.study.runner import run_many
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--p-s", default="100,10,1", help="stress.p_s values (Pa), comma-separated")
@@ -59,11 +60,19 @@ def main(argv=None):
                     help="a case key for every run, as fempic run --set")
     ap.add_argument("--out", type=Path, default=Path("results/discharge_law_stiffness"))
     args = ap.parse_args(argv)
-    values = [float(v) for v in args.p_s.split(",")]
+    try:
+        values = [float(v) for v in args.p_s.split(",")]
+    except ValueError:
+        ap.error(f"--p-s {args.p_s!r}: allowed: positive numbers (Pa), comma-separated")
+    if not all(v > 0 for v in values):
+        ap.error(f"--p-s {args.p_s!r}: allowed: positive numbers (Pa), comma-separated")
     variants = {"base": {}, "tall": {"geometry.height": H_TALL}, "wide": {"outlet.width": W_WIDE}}
     jobs, keys = [], []
     for p_s in values:
-        c = granular_silo(p_s, args.end, args.window, args.sets)
+        try:
+            c = granular_silo(p_s, args.end, args.window, args.sets)
+        except CaseError as e:
+            ap.error(str(e))
         for k, v in variants.items():
             jobs.append((apply_overrides(c, v), args.out / f"p_s_{p_s:g}" / k))
             keys.append((p_s, k))
