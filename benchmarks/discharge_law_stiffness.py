@@ -17,7 +17,8 @@ flux at p_s = 100 but not below it: at p_s = 10 the short silo's flux settles on
 `--set` changes the silo for every p_s (e.g. `--set walls.wall_stress=column --set
 walls.column_bin=0.004`: the front/back walls pressed by the column load, J1-J2).
 
-Prints one line per p_s, then one JSON object on the last line.
+Prints one line per p_s (with eps_p and phi on the silo's axis, over the middle half of its height, at the end of the base and the
+tall run, from their checkpoints), then one JSON object on the last line.
 """
 from __future__ import annotations
 
@@ -41,6 +42,22 @@ def granular_silo(p_s, end, window, sets=()):
                                   "walls.mu_w": 0.3, "stress.p_s": p_s, "time.end": end,
                                   "time.sample_window": window})
     return apply_overrides(silo, list(sets)) if sets else silo
+
+
+def axis_state(case, run_dir, half_width=0.002):
+    """eps_p and phi (Pa) at the nodes within half_width of the silo's axis over the middle
+    half of the bed's height (away from the orifice's free fall and the feed), in the run's
+    final checkpoint (a one-rank run): the ranges (eps_min, eps_max, phi_min, phi_max)."""
+    import numpy as np
+    from mpi4py import MPI
+    from fempic.fem import compat
+    from fempic.fem.geometry import create_domain
+    state = np.load(Path(run_dir) / "checkpoint" / "rank0.npz")
+    x = compat.node_coordinates(compat.scalar_space(create_domain(case, MPI.COMM_SELF).mesh))
+    h = case.geometry.height
+    axis = (np.abs(x[:, 0]) < half_width) & (x[:, 1] >= h / 4) & (x[:, 1] <= 3 * h / 4)
+    eps, phi = state["sim.eps_p"][axis], state["packing.phi"][axis]
+    return float(eps.min()), float(eps.max()), float(phi.min()), float(phi.max())
 
 
 def h_tot(case):
@@ -81,9 +98,11 @@ def main(argv=None):
     for (p_s, k), (case, _), r in zip(keys, jobs, res):
         if r["lost_kg"] != 0:
             raise SystemExit(f"p_s = {p_s:g}, {k}: the run lost {r['lost_kg']} kg")
+        e0, e1, f0, f1 = axis_state(case, r["run_dir"])
         rows.setdefault(p_s, {})[k] = dict(m_dot=r["m_dot"], m_dot_err=r["m_dot_err"],
                                            quasi_steady=r["quasi_steady"], h_tot=h_tot(case),
-                                           outlet_width=case.outlet.width)
+                                           outlet_width=case.outlet.width,
+                                           axis_eps_p=[e0, e1], axis_phi=[f0, f1])
     out = []
     for p_s, row in rows.items():
         b0, t, w = row["base"], row["tall"], row["wide"]
@@ -92,7 +111,11 @@ def main(argv=None):
         out.append(dict(p_s=p_s, a=a, b=b, runs=row))
         print(f"p_s = {p_s:g} Pa: m_dot {b0['m_dot']:.1f} (H_tot {b0['h_tot']:.2f} m, W 8 mm), "
               f"{t['m_dot']:.1f} (H_tot {t['h_tot']:.2f} m), {w['m_dot']:.1f} (W 16 mm): "
-              f"a = {a:.2f}, b = {b:.2f} (Beverloo 1.5, 0)", flush=True)
+              f"a = {a:.2f}, b = {b:.2f} (Beverloo 1.5, 0); on the axis at the end, base "
+              f"eps_p {b0['axis_eps_p'][0]:.3f}-{b0['axis_eps_p'][1]:.3f}, phi "
+              f"{b0['axis_phi'][0]:.0f}-{b0['axis_phi'][1]:.0f} Pa; tall eps_p "
+              f"{t['axis_eps_p'][0]:.3f}-{t['axis_eps_p'][1]:.3f}, phi "
+              f"{t['axis_phi'][0]:.0f}-{t['axis_phi'][1]:.0f} Pa", flush=True)
     print(json.dumps({"benchmark": "discharge_law_stiffness", "end": args.end,
                       "window": args.window, "set": args.sets, "rows": out}))
 
