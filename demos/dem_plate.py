@@ -121,10 +121,16 @@ Ho = base.geometry.outlet_height
 dem = read_measured(args.data / "dem_plate.csv").moved_y(-Ho)
 
 
-def _csv(path):
+def _csv_rows(path):
+    """The header (stripped names) and the data rows of one of the DEM's CSV files, its #
+    lines skipped."""
     rows = [ln.split(",") for ln in path.read_text().splitlines()
             if ln and not ln.startswith("#")]
-    return {r[0]: float(r[1]) for r in rows[1:]}
+    return [h.strip() for h in rows[0]], rows[1:]
+
+
+def _csv(path):
+    return {r[0]: float(r[1]) for r in _csv_rows(path)[1]}
 
 
 summ, zones = _csv(args.data / "results" / "summary.csv"), _csv(args.data / "results" / "zones.csv")
@@ -147,10 +153,8 @@ def _dem_flux(path):
     """The DEM's weighed flux per snapshot over its averaging time (None without the file)."""
     if not path.is_file():
         return None
-    rows = [ln.split(",") for ln in path.read_text().splitlines()
-            if ln and not ln.startswith("#")]
-    head = [h.strip() for h in rows[0]]
-    data = np.array([[float(v) for v in r] for r in rows[1:]])
+    head, rows = _csv_rows(path)
+    data = np.array([[float(v) for v in r] for r in rows])
     t, g = data[:, head.index("t_s")], data[:, head.index("G_deleted_kg_m2s")]
     return g[(t >= 0.904 - 1e-9) & np.isfinite(g)]
 
