@@ -17,8 +17,9 @@ flux at p_s = 100 but not below it: at p_s = 10 the short silo's flux settles on
 `--set` changes the silo for every p_s (e.g. `--set walls.wall_stress=column --set
 walls.column_bin=0.004`: the front/back walls pressed by the column load, J1-J2).
 
-Prints one line per p_s (with eps_p and phi on the silo's axis, over the middle half of its height, at the end of the base and the
-tall run, from their checkpoints), then one JSON object on the last line.
+Prints one line per p_s (with eps_p and phi on the silo's axis, over the middle half of its
+height, at the end of the base and the tall run, from their checkpoints), then one JSON object
+on the last line.
 """
 from __future__ import annotations
 
@@ -80,8 +81,8 @@ def main(argv=None):
     try:
         values = [float(v) for v in args.p_s.split(",")]
     except ValueError:
-        ap.error(f"--p-s {args.p_s!r}: allowed: positive numbers (Pa), comma-separated")
-    if not all(v > 0 for v in values):
+        values = []
+    if not values or not all(v > 0 for v in values):
         ap.error(f"--p-s {args.p_s!r}: allowed: positive numbers (Pa), comma-separated")
     variants = {"base": {}, "tall": {"geometry.height": H_TALL}, "wide": {"outlet.width": W_WIDE}}
     jobs, keys = [], []
