@@ -450,11 +450,15 @@ class PlasticALG2(_FrictionBase):
         self._tau = fem.Function(S0)
         self._e_tau = compat.expression(self.mu_y * self._yield_pressure(), S0)
         self.eta = fem.Function(S0)                    # the viscosity of (C1), Pa s
-        self._r = fem.Constant(mesh, PETSc.ScalarType(1.0))
+        # the u-step's operator is linear in r: A(r) = F + r K, F = 2 int eta dev D(u) : D(w)
+        # plus the lumped mass (once per step), K = 2 int dev D(u) : D(w) plus the wall's
+        # blocks per unit r (once): a change of r is a matrix sum, not an assembly
         u, w = ufl.TrialFunction(self.V), ufl.TestFunction(self.V)
-        Dw = ufl.sym(ufl.grad(w))
-        self._a = compat.form(2.0 * (self._r + self.eta) * ufl.inner(ufl.dev(ufl.sym(ufl.grad(u))), Dw)
-                              * self._dx)
+        DuDw = ufl.inner(ufl.dev(ufl.sym(ufl.grad(u))), ufl.sym(ufl.grad(w)))
+        self._a_eta = compat.form(2.0 * self.eta * DuDw * self._dx)
+        self._a_unit = compat.form(2.0 * DuDw * self._dx)
+        self._viscous = type(self)._update_viscosity is not PlasticALG2._update_viscosity
+        self._K = self._F = None
         self._n_own = mesh.topology.index_map(mesh.topology.dim).size_local
         self.h = (proj.total_m / mesh.comm.allreduce(self._n_own)) ** (1.0 / gd)
         self._vol = compat.cell_volumes(mesh)[:self._n_own]
@@ -504,11 +508,12 @@ class PlasticALG2(_FrictionBase):
         self._mub = np.zeros((len(self._wb), gd))
         self._has_wall = mesh.comm.allreduce(len(self._wb)) > 0
 
-    def _boundary_operator(self, A):
-        """Add M_b (r_b P_b + kappa n_b n_b^T) to the blocks of the wall nodes (C3)."""
+    def _boundary_operator(self, A, r=1.0):
+        """Add M_b (r_b P_b + kappa n_b n_b^T), r_b = r / h, to the blocks of the wall nodes
+        (C3)."""
         if self.mu_wall is None:
             return
-        gd, rb = self.gdim, float(self._r.value) / self.h
+        gd, rb = self.gdim, float(r) / self.h
         nn = self._nb[:, :, None] * self._nb[:, None, :]
         blocks = self._Mb[:, None, None] * (rb * (np.eye(gd)[None] - nn) + 1e3 * rb * nn)
         for b, blk in zip(self._wb, blocks):    # a loop over boundary nodes, not parcels
@@ -569,17 +574,36 @@ class PlasticALG2(_FrictionBase):
         """Set eta of (C1) for this step (here: none; self._tau holds tau_y per cell and
         self.u the last step's velocity)."""
 
+    def _penalty_operator(self, rho_f, dt, r, new_step):
+        """The u-step's operator A(r) = F + r K of (C2) (see __init__): F assembled when
+        new_step (eta and rho_w of this step), K once; A refactorised at the next solve."""
+        if self._K is None:
+            self._K = compat.assemble_matrix(self._a_unit, self.bcs)
+            self._boundary_operator(self._K, 1.0)
+            self._A = self._K.duplicate(copy=True)
+        if new_step:
+            if self._viscous:
+                self._F = compat.assemble_matrix(self._a_eta, self.bcs, self._F)
+            self._diag.x.array.reshape(-1, self.gdim)[:] = (rho_f * self._m / dt)[:, None]
+        same = PETSc.Mat.Structure.SAME_NONZERO_PATTERN
+        self._K.copy(self._A, structure=same)
+        self._A.scale(r)
+        if self._viscous:
+            self._A.axpy(1.0, self._F, structure=same)
+        self._A.setDiagonal(compat.petsc_vector(self._diag), addv=PETSc.InsertMode.ADD_VALUES)
+        self._A.assemble()
+        self._ksp.setOperators(self._A)
+
     def solve(self, rho_w, j_w, p, dt):
         """u of (C1) from nodal rho_w, j_w and the frictional pressure p; returns (u, u_hat)."""
         rho_f, jw = self._inputs(rho_w, j_w, p)
         comm = self.mesh.comm
         r0 = comm.allreduce(float(np.max(rho_f, initial=0.0)), op=MPI.MAX) * self.h ** 2 / dt
         r = r0 * self._r_scale[0]
-        self._r.value = r
         self._tau.interpolate(self._e_tau)
         tau = self._tau.x.array
         self._update_viscosity()
-        self._operator(self._a, rho_f, dt)
+        self._penalty_operator(rho_f, dt, r, new_step=True)
         gd = self.gdim
         base = jw * (self._m / dt)[:, None]
         b = compat.petsc_vector(self.rhs)
@@ -630,9 +654,8 @@ class PlasticALG2(_FrictionBase):
                 if scale != self._r_scale[0]:
                     self._r_scale[0] = scale
                     r = r0 * scale
-                    self._r.value = r
                     rb = r / self.h
-                    self._operator(self._a, rho_f, dt)
+                    self._penalty_operator(rho_f, dt, r, new_step=False)
         self.iterations = it
         self.converged = bool(done)
         self.residual = math.sqrt(max(primal, dual) / norm2)
