@@ -171,7 +171,9 @@ class _FrictionBase(Model):
         self._facet_tags = facet_tags
         self.bcs = [compat.dirichlet_bc(np.zeros(self.gdim), V, fdim, facets)]
         self._A = None
-        opts = compat.direct_solver(mesh.comm, symmetric=False)
+        # the u-step's operator is symmetric positive definite (the lumped mass plus symmetric
+        # viscous, penalty and wall terms): Cholesky on one process
+        opts = compat.direct_solver(mesh.comm, symmetric=True)
         opts.update(petsc_options or {})
         self._ksp = compat.ksp(mesh.comm, f"fempic_frictional_{id(self)}_", opts)
         # lumped masses m_i per vector block, in V's ordering
