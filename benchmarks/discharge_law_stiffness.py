@@ -6,7 +6,9 @@ Eq. 9's p_s is the regularisation of the packing constraint eps_p <= eps_cp (bea
 the limit p_s -> 0 is the hard constraint), and the rheology's yield stress is mu_s phi with
 phi = tau_p of the step.  A result of the rheology should therefore not depend on p_s once it
 is small; this benchmark measures whether the silo's m_dot ~ W^a H^b does.  Per p_s: fill
-heights H_tot = 0.07 and 0.17 m at W = 8 mm, and W = 8 and 16 mm at H_tot = 0.07 m, each run
+heights H_tot = 0.07 and 0.17 m at W = 8 mm and at W = 16 mm (b at each width: the 8 mm
+orifice is 3.2 of the reduced case's 2.5 mm cells, the 16 mm one 6.4), and W = 8 and 16 mm at
+H_tot = 0.07 m (a), each run
 `--end` seconds with the last `--window` averaged (the test's 0.8 s and 0.6 s reach a steady
 flux at p_s = 100 but not below it: at p_s = 10 the short silo's flux settles only after
 ~0.8 s).
@@ -15,7 +17,8 @@ flux at p_s = 100 but not below it: at p_s = 10 the short silo's flux settles on
                                                  [--set KEY=VALUE ...] [--out DIR]
 
 `--set` changes the silo for every p_s (e.g. `--set walls.wall_stress=column --set
-walls.column_bin=0.004`: the front/back walls pressed by the column load, J1-J2).
+walls.column_bin=0.004`: the front/back walls pressed by the column load, J1-J2; `--set
+mesh.size=0.00125 --set projection.length=0.002`: the cells and the filter halved).
 
 Prints one line per p_s (with eps_p and phi on the silo's axis, over the middle half of its
 height, at the end of the base and the tall run, from their checkpoints), then one JSON object
@@ -84,7 +87,8 @@ def main(argv=None):
         values = []
     if not values or not all(v > 0 for v in values):
         ap.error(f"--p-s {args.p_s!r}: allowed: positive numbers (Pa), comma-separated")
-    variants = {"base": {}, "tall": {"geometry.height": H_TALL}, "wide": {"outlet.width": W_WIDE}}
+    variants = {"base": {}, "tall": {"geometry.height": H_TALL}, "wide": {"outlet.width": W_WIDE},
+                "tall_wide": {"geometry.height": H_TALL, "outlet.width": W_WIDE}}
     jobs, keys = [], []
     for p_s in values:
         try:
@@ -106,13 +110,16 @@ def main(argv=None):
                                            axis_eps_p=[e0, e1], axis_phi=[f0, f1])
     out = []
     for p_s, row in rows.items():
-        b0, t, w = row["base"], row["tall"], row["wide"]
+        b0, t, w, tw = row["base"], row["tall"], row["wide"], row["tall_wide"]
         b = math.log(t["m_dot"] / b0["m_dot"]) / math.log(t["h_tot"] / b0["h_tot"])
+        b_wide = math.log(tw["m_dot"] / w["m_dot"]) / math.log(tw["h_tot"] / w["h_tot"])
         a = math.log(w["m_dot"] / b0["m_dot"]) / math.log(w["outlet_width"] / b0["outlet_width"])
-        out.append(dict(p_s=p_s, a=a, b=b, runs=row))
+        out.append(dict(p_s=p_s, a=a, b=b, b_wide=b_wide, runs=row))
         print(f"p_s = {p_s:g} Pa: m_dot {b0['m_dot']:.1f} (H_tot {b0['h_tot']:.2f} m, W 8 mm), "
-              f"{t['m_dot']:.1f} (H_tot {t['h_tot']:.2f} m), {w['m_dot']:.1f} (W 16 mm): "
-              f"a = {a:.2f}, b = {b:.2f} (Beverloo 1.5, 0); on the axis at the end, base "
+              f"{t['m_dot']:.1f} (H_tot {t['h_tot']:.2f} m), {w['m_dot']:.1f} (W 16 mm), "
+              f"{tw['m_dot']:.1f} (H_tot {tw['h_tot']:.2f} m, W 16 mm): a = {a:.2f}, b = "
+              f"{b:.2f} at W 8 mm and {b_wide:.2f} at W 16 mm (Beverloo 1.5, 0); on the axis "
+              f"at the end, base "
               f"eps_p {b0['axis_eps_p'][0]:.3f}-{b0['axis_eps_p'][1]:.3f}, phi "
               f"{b0['axis_phi'][0]:.0f}-{b0['axis_phi'][1]:.0f} Pa; tall eps_p "
               f"{t['axis_eps_p'][0]:.3f}-{t['axis_eps_p'][1]:.3f}, phi "
