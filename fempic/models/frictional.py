@@ -216,11 +216,7 @@ class _FrictionBase(Model):
         self._diag.x.array.reshape(-1, self.gdim)[:] = (rho_f * self._m / dt)[:, None]
         self._A.setDiagonal(compat.petsc_vector(self._diag), addv=PETSc.InsertMode.ADD_VALUES)
         self._A.assemble()
-        self._boundary_operator(self._A)
         self._ksp.setOperators(self._A)
-
-    def _boundary_operator(self, A):
-        """Nodal boundary terms added to the assembled operator (none: rough = no-slip)."""
 
     def _linear_solve(self, b):
         compat.set_bc(b, self.bcs)
@@ -510,12 +506,12 @@ class PlasticALG2(_FrictionBase):
         self._mub = np.zeros((len(self._wb), gd))
         self._has_wall = mesh.comm.allreduce(len(self._wb)) > 0
 
-    def _boundary_operator(self, A, r=1.0):
-        """Add M_b (r_b P_b + kappa n_b n_b^T), r_b = r / h, to the blocks of the wall nodes
-        (C3)."""
+    def _wall_blocks(self, A):
+        """Add M_b (r_b P_b + kappa n_b n_b^T) per unit r (r_b = 1 / h) to the blocks of the
+        wall nodes (C3): the wall's part of K."""
         if self.mu_wall is None:
             return
-        gd, rb = self.gdim, float(r) / self.h
+        gd, rb = self.gdim, 1.0 / self.h
         nn = self._nb[:, :, None] * self._nb[:, None, :]
         blocks = self._Mb[:, None, None] * (rb * (np.eye(gd)[None] - nn) + 1e3 * rb * nn)
         for b, blk in zip(self._wb, blocks):    # a loop over boundary nodes, not parcels
@@ -581,7 +577,7 @@ class PlasticALG2(_FrictionBase):
         new_step (eta and rho_w of this step), K once; A refactorised at the next solve."""
         if self._K is None:
             self._K = compat.assemble_matrix(self._a_unit, self.bcs)
-            self._boundary_operator(self._K, 1.0)
+            self._wall_blocks(self._K)
             self._A = self._K.duplicate(copy=True)
         if new_step:
             if self._viscous:
