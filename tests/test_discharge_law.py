@@ -100,7 +100,8 @@ def test_the_granular_rheology_with_side_wall_friction_discharges_by_beverloos_l
     Torricelli's a = 1, b = 1/2 (the frictionless bed above) lie 3.3 and 5 tolerances away.
     Not tested: the flat-bottomed silo's stagnant corners; at the floor the corner nodes move
     at 4-10 % of the speed above the orifice (0.003-0.008 against 0.075 m/s), 15-35 % of the
-    bed's speed 40 mm up: they creep (docs/paper-comparison.md).  The 8 mm orifice is 3.2 of
+    bed's speed 40 mm up: they creep, in 1.25 mm cells at 0.4-1.8 %, where a liquid's (the
+    paper's model's) corners move at 3.1-3.4 % (docs/paper-comparison.md).  The 8 mm orifice is 3.2 of
     these 2.5 mm cells: benchmarks/discharge_law_stiffness.py measures a = 1.88, b = 0.08 over
     2 s runs here and a = 1.53, b = -0.03 in 1.25 mm cells at p_s = 100; at p_s = 10 a loose
     stream runs down the tall silo in these cells (b = 2.11), and in 1.25 mm cells a = 2.26, b
