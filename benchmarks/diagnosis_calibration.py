@@ -27,7 +27,6 @@ from pathlib import Path
 
 import numpy as np
 
-TINY = ["time.end=0.1", "time.sample_window=0.05", "mesh.size=0.004"]
 EFFECTS = {"p_s": (10.0, 300.0), "side_wall_friction": (0.15, 0.3), "piv_scale": (0.85, 1.15)}
 
 
@@ -49,10 +48,16 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--null", type=int, default=20, help="data sets with no effect")
     ap.add_argument("--per-effect", type=int, default=10, help="data sets per effect")
+    ap.add_argument("--end", type=float, default=0.1,
+                    help="time.end of every run (s; the tests' 0.1 by default)")
+    ap.add_argument("--sample-window", type=float, default=0.05,
+                    help="time.sample_window of every run (s; the tests' 0.05 by default)")
     ap.add_argument("--out", type=Path, default=Path("results/diagnosis_calibration"))
     args = ap.parse_args(argv)
     t0 = time.time()
-    case = load_case("demos/cases/cylinder_small.toml", TINY)
+    tiny = [f"time.end={args.end:g}", f"time.sample_window={args.sample_window:g}",
+            "mesh.size=0.004"]
+    case = load_case("demos/cases/cylinder_small.toml", tiny)
     sets = [("none", None, {})] * args.null
     for name, truths in EFFECTS.items():
         sets += [(name, truths[i % 2], {name: truths[i % 2]}) for i in range(args.per_effect)]
@@ -110,7 +115,7 @@ def main(argv=None):
               f"{e['coverage']:.2f} | {e['coverage_ci95'][0]:.2f}-{e['coverage_ci95'][1]:.2f} "
               f"| >= 0.85 |")
     print(json.dumps({"benchmark": "diagnosis_calibration", "case": "cylinder_small",
-                      "tiny": TINY, "wall_s": time.time() - t0, "rates": out, "rows": rows}))
+                      "tiny": tiny, "wall_s": time.time() - t0, "rates": out, "rows": rows}))
 
 
 if __name__ == "__main__":

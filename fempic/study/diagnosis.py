@@ -43,7 +43,10 @@ The diagnosis, step by step (``diagnose``):
    when after the refinement (refine > 0) no candidate fits (the least chi^2 above its 1 %
    level), every solver candidate whose runs lie on one side of the case value gets one, and
    the best of them are refined again (a response that is not monotonic can fit the shape on
-   one side and the level on the other).
+   one side and the level on the other); if still none fits, the next `refine` candidates
+   that have not been refined and whose screening would make them a cause are refined, and
+   so on until one fits or none is left (a response not linear in q can rank the cause low
+   on the straight line).
 5. Decision, on chi^2 / B (B = max(1, chi^2_best / dof), the Birge ratio: the noise scaled up
    when the best fit is worse than the errors say): the best candidate is the cause if it
    lowers chi^2 below the base case's by more than chi2.isf(0.01 / N, 1) (N candidates: the
@@ -484,6 +487,19 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         again = [n for n in sorted(cands, key=lambda n: results[n]["chi2"])[:max(0, refine)]
                  if n in mirrored]
         refine_all(again)
+    # still nothing fits: the straight-line screen may have ranked the cause too low (a
+    # response not linear in u: p_s = 10 hidden in the tiny case at 0.2 s, where the line
+    # through the runs at 100 and 30 Pa points to 24 Pa and ranks p_s fifth); the next
+    # `refine` candidates not refined yet, by chi^2, are refined in turn while any of them
+    # would be a cause, until one fits
+    level = float(chi2_dist.isf(CAUSE_P / max(1, len(results)), 1))
+    while refine > 0 and results and min(r["chi2"] for r in results.values()) > poor:
+        rest = [n for n in sorted(cands, key=lambda n: results[n]["chi2"])
+                if results[n]["refined"] is False and chi2_0 - results[n]["chi2"] > level]
+        if not rest:
+            break
+        log("diagnose: nothing fits yet; refining " + ", ".join(rest[:refine]))
+        refine_all(rest[:refine])
 
     # 5. decision
     best = min(results, key=lambda n: results[n]["chi2"]) if results else None
