@@ -2,7 +2,8 @@
 the stderr's coverage on data with one, each over many independent data sets.
 
 Every data set is a run of the tiny case of tests/test_diagnosis.py (`cylinder_small.toml`,
-0.1 s, last 0.05 s, 4 mm cells) with its own particle seed (1000 + i; the diagnosis' own runs
+0.1 s, last 0.05 s, 4 mm cells; `--end` and `--sample-window` run it longer, every run of the
+data and of the diagnosis alike) with its own particle seed (1000 + i; the diagnosis' own runs
 use the case's seed 1), sampled like the camera with 2 % noise from its own noise seed.  Null
 data sets have no effect; each effect's data sets alternate between two truths on either side
 of the case value where the effect has two sides (p_s 10 and 300 Pa against the case's 100;
@@ -10,12 +11,13 @@ piv_scale 0.85 and 1.15 against 1), and two strengths of a missing physics term 
 0.3; 0 is its lower bound).  Each is diagnosed with every candidate that applies (12),
 `--refine 2 --max-runs 2`, one runs directory for all (base, re-seed and probes made once).
 
-    python benchmarks/diagnosis_calibration.py [--null 20] [--per-effect 10] [--out DIR]
+    python benchmarks/diagnosis_calibration.py [--null 20] [--per-effect 10] [--end 0.1]
+        [--sample-window 0.05] [--out DIR]
 
 Reports the false-alarm rate (null data sets given a cause), the detection rate (the effect
 named), the coverage (truth within 2 stderr of the fitted value, over the detections) and the
-Wilson 95 % interval of each; the markdown table, then one JSON object on the last line.  About
-40 min on 2 cores with the defaults.
+Wilson 95 % interval of each; the markdown table, then one JSON object on the last line.
+12-35 min on 2 cores with the defaults, ~50 min with `--end 0.2 --sample-window 0.1`.
 """
 from __future__ import annotations
 
