@@ -17,7 +17,7 @@ piv_scale 0.85 and 1.15 against 1), and two strengths of a missing physics term 
 Reports the false-alarm rate (null data sets given a cause), the detection rate (the effect
 named), the coverage (truth within 2 stderr of the fitted value, over the detections) and the
 Wilson 95 % interval of each; the markdown table, then one JSON object on the last line.
-12-35 min on 2 cores with the defaults, ~50 min with `--end 0.2 --sample-window 0.1`.
+12-35 min on 2 cores with the defaults, ~45 min with `--end 0.2 --sample-window 0.1`.
 """
 from __future__ import annotations
 
