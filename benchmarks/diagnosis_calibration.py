@@ -9,10 +9,11 @@ data sets have no effect; each effect's data sets alternate between two truths o
 of the case value where the effect has two sides (p_s 10 and 300 Pa against the case's 100;
 piv_scale 0.85 and 1.15 against 1), and two strengths of a missing physics term (mu_w 0.15 and
 0.3; 0 is its lower bound).  Each is diagnosed with every candidate that applies (12),
-`--refine 2 --max-runs 2`, one runs directory for all (base, re-seed and probes made once).
+`--refine 2 --max-runs 2` as the tests do (or the benchmark's own `--refine`, `--max-runs`),
+one runs directory for all (base, re-seed and probes made once).
 
     python benchmarks/diagnosis_calibration.py [--null 20] [--per-effect 10] [--end 0.1]
-        [--sample-window 0.05] [--out DIR]
+        [--sample-window 0.05] [--refine 2] [--max-runs 2] [--out DIR]
 
 Reports the false-alarm rate (null data sets given a cause), the detection rate (the effect
 named), the coverage (truth within 2 stderr of the fitted value, over the detections) and the
@@ -54,6 +55,9 @@ def main(argv=None):
                     help="time.end of every run (s; the tests' 0.1 by default)")
     ap.add_argument("--sample-window", type=float, default=0.05,
                     help="time.sample_window of every run (s; the tests' 0.05 by default)")
+    ap.add_argument("--refine", type=int, default=2, help="diagnose's --refine (the tests' 2)")
+    ap.add_argument("--max-runs", type=int, default=2,
+                    help="diagnose's --max-runs (the tests' 2)")
     ap.add_argument("--out", type=Path, default=Path("results/diagnosis_calibration"))
     args = ap.parse_args(argv)
     t0 = time.time()
@@ -74,7 +78,8 @@ def main(argv=None):
             np.random.default_rng(5000 + i), camera=split_effects(eff)[1],
             mass_flux_err=r["m_dot_err"])
         rep = diagnosis.diagnose(case, MeasuredData(meta=meta, columns=cols),
-                                 args.out / "diag" / f"{i:03d}", refine=2, max_runs=2,
+                                 args.out / "diag" / f"{i:03d}", refine=args.refine,
+                                 max_runs=args.max_runs,
                                  runs_dir=args.out / "runs", log=lambda s: None)
         f = rep["fitted"].get(rep["cause"], {})
         row = dict(i=i, effect=name, truth=q, cause=rep["cause"], value=f.get("value"),
@@ -117,7 +122,7 @@ def main(argv=None):
               f"{e['coverage']:.2f} | {e['coverage_ci95'][0]:.2f}-{e['coverage_ci95'][1]:.2f} "
               f"| >= 0.85 |")
     print(json.dumps({"benchmark": "diagnosis_calibration", "case": "cylinder_small",
-                      "tiny": tiny, "wall_s": time.time() - t0, "rates": out, "rows": rows}))
+                      "tiny": tiny, "refine": args.refine, "max_runs": args.max_runs, "wall_s": time.time() - t0, "rates": out, "rows": rows}))
 
 
 if __name__ == "__main__":
