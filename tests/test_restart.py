@@ -272,3 +272,55 @@ def test_runs_leave_petsc_options_database_empty():
         sim.step()
         sim.gas.renew_solvers()
     assert dict(PETSc.Options().getAll()) == before
+
+
+def test_a_study_worker_whose_parent_dies_stops_its_run_with_a_checkpoint(tmp_path):
+    """A study's worker process (fempic.study.runner._Worker) given a long run, and its parent
+    then killed (SIGKILL: no clean-up of its own): the worker must not run on for nobody.
+    Within a few seconds of the parent's death it ends the run as on SIGTERM, after its step,
+    with a checkpoint and a partial summary that a restart continues from (the run had 5 s of
+    flow to go, ~30 min here).  Deadline 60 s: the watchdog polls every 1 s and a step of this
+    case takes ~0.05 s; the rest is the checkpoint's writing."""
+    import time
+    run_dir = tmp_path / "run"
+    parent = subprocess.Popen([sys.executable, "-c", f"""
+import sys, time
+from pathlib import Path
+from fempic.case import case_to_toml, load_case
+from fempic.study import runner
+d = Path({str(run_dir)!r})
+d.mkdir(parents=True)
+case = load_case({str(SMALL)!r}, {TINY + ["time.end=5.0"]!r})
+(d / "case.toml").write_text(case_to_toml(case))
+w = runner._Worker()
+w.proc.stdin.write(f"{{d / 'case.toml'}}\\t{{d}}\\n")
+w.proc.stdin.flush()
+print(w.proc.pid, flush=True)
+time.sleep(600)
+"""], stdout=subprocess.PIPE, text=True)
+    try:
+        pid = int(parent.stdout.readline())
+        t0 = time.time()
+        while not (run_dir / "checkpoint" / "checkpoint.json").exists():
+            assert time.time() - t0 < 300, "the worker's run wrote no checkpoint"
+            time.sleep(0.5)
+    finally:
+        parent.kill()
+        parent.wait()
+
+    def running(pid):
+        try:
+            status = Path(f"/proc/{pid}/status").read_text()
+        except OSError:
+            return False
+        return "\nState:\tZ" not in status           # a zombie has ended
+    t0 = time.time()
+    while running(pid):
+        if time.time() - t0 > 60:
+            os.kill(pid, signal.SIGKILL)
+            pytest.fail("the worker ran on after its parent died")
+        time.sleep(0.5)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["interrupted"]["step"] > 40              # past the first checkpoint
+    ck = json.loads((run_dir / "checkpoint" / "checkpoint.json").read_text())
+    assert ck["step"] == summary["interrupted"]["step"]

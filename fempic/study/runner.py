@@ -121,11 +121,30 @@ def _run_file(toml_path, run_dir):
     run_one(load_case(toml_path), run_dir)
 
 
+def _stop_with_parent(poll: float = 1.0):
+    """A daemon thread that sends this process SIGTERM once the process that started it has
+    died (this one is then adopted: its parent pid changes).  A run in progress then ends as
+    on any SIGTERM, after its step, with a checkpoint and a partial summary (fempic.run), so a
+    study killed mid-run leaves no worker computing for nobody; stdin's end alone would stop
+    the worker only after its run."""
+    import signal
+    import time
+    parent = os.getppid()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(poll)
+        os.kill(os.getpid(), signal.SIGTERM)
+    threading.Thread(target=watch, daemon=True, name="stop-with-parent").start()
+
+
 def _serve():
     """A worker process's loop: one ``case.toml<TAB>run_dir`` line per run on stdin; the run's
     output (Python's and PETSc's) goes to run_dir/run.log; one line ``ok`` or ``failed`` back
-    on the original stdout per run.  Ends when stdin closes."""
+    on the original stdout per run.  Ends when stdin closes, or when its parent dies
+    (`_stop_with_parent`)."""
     import traceback
+    _stop_with_parent()
     reply = os.fdopen(os.dup(1), "w", buffering=1)
     for line in sys.stdin:
         toml, run_dir = line.rstrip("\n").split("\t")
