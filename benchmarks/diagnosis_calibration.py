@@ -122,7 +122,8 @@ def main(argv=None):
               f"{e['coverage']:.2f} | {e['coverage_ci95'][0]:.2f}-{e['coverage_ci95'][1]:.2f} "
               f"| >= 0.85 |")
     print(json.dumps({"benchmark": "diagnosis_calibration", "case": "cylinder_small",
-                      "tiny": tiny, "refine": args.refine, "max_runs": args.max_runs, "wall_s": time.time() - t0, "rates": out, "rows": rows}))
+                      "tiny": tiny, "refine": args.refine, "max_runs": args.max_runs,
+                      "wall_s": time.time() - t0, "rates": out, "rows": rows}))
 
 
 if __name__ == "__main__":

@@ -108,12 +108,15 @@ def main(argv=None):
                                            quasi_steady=r["quasi_steady"], h_tot=h_tot(case),
                                            outlet_width=case.outlet.width,
                                            axis_eps_p=[e0, e1], axis_phi=[f0, f1])
+
+    def exponent(hi, lo, key):
+        """d log m_dot / d log key between the runs lo and hi."""
+        return math.log(hi["m_dot"] / lo["m_dot"]) / math.log(hi[key] / lo[key])
     out = []
     for p_s, row in rows.items():
         b0, t, w, tw = row["base"], row["tall"], row["wide"], row["tall_wide"]
-        b = math.log(t["m_dot"] / b0["m_dot"]) / math.log(t["h_tot"] / b0["h_tot"])
-        b_wide = math.log(tw["m_dot"] / w["m_dot"]) / math.log(tw["h_tot"] / w["h_tot"])
-        a = math.log(w["m_dot"] / b0["m_dot"]) / math.log(w["outlet_width"] / b0["outlet_width"])
+        b, b_wide = exponent(t, b0, "h_tot"), exponent(tw, w, "h_tot")
+        a = exponent(w, b0, "outlet_width")
         out.append(dict(p_s=p_s, a=a, b=b, b_wide=b_wide, runs=row))
         print(f"p_s = {p_s:g} Pa: m_dot {b0['m_dot']:.1f} (H_tot {b0['h_tot']:.2f} m, W 8 mm), "
               f"{t['m_dot']:.1f} (H_tot {t['h_tot']:.2f} m), {w['m_dot']:.1f} (W 16 mm), "

@@ -162,6 +162,13 @@ MAX_MEMBERS = 8                 # the largest seed ensemble `--ensemble auto` ma
 MAX_WINDOW = 4                  # the longest sample window `--window auto` makes, x the case's
 
 
+def cause_level(n_candidates):
+    """The chi^2 gain a candidate must beat to be a cause: the 1 % level of the best of N
+    one-parameter fits (Bonferroni), chi2.isf(0.01 / N, 1)."""
+    from scipy.stats import chi2 as chi2_dist
+    return float(chi2_dist.isf(CAUSE_P / max(1, n_candidates), 1))
+
+
 def extended_case(case, w):
     """The case with a sample window w times the case's and the run longer by the part
     added: the window keeps its start, so a run of the case continues into it."""
@@ -492,7 +499,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     # through the runs at 100 and 30 Pa points to 24 Pa and ranks p_s fifth); the next
     # `refine` candidates not refined yet, by chi^2, are refined in turn while any of them
     # would be a cause, until one fits
-    level = float(chi2_dist.isf(CAUSE_P / max(1, len(results)), 1))
+    level = cause_level(len(results))
     while refine > 0 and results and min(r["chi2"] for r in results.values()) > poor:
         rest = [n for n in sorted(cands, key=lambda n: results[n]["chi2"])
                 if results[n]["refined"] is False and chi2_0 - results[n]["chi2"] > level]
@@ -505,8 +512,8 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     best = min(results, key=lambda n: results[n]["chi2"]) if results else None
     birge = max(1.0, results[best]["chi2"] / dof) if best else 1.0
     # the best of N one-parameter fits improves chi^2 by chance more often than one does:
-    # the 1 % level is taken over all N (Bonferroni), chi2.isf(0.01 / N, 1)
-    cause_chi2 = float(chi2_dist.isf(CAUSE_P / max(1, len(results)), 1))
+    # the 1 % level is taken over all N (Bonferroni)
+    cause_chi2 = cause_level(len(results))
     cause = best if best and (chi2_0 - results[best]["chi2"]) / birge > cause_chi2 else "none"
     # and it must do better on the data the fit did not use: the held-out lines' Delta (with
     # one group of lines, m_dot's deviation) must fall
@@ -791,9 +798,8 @@ def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_ru
     when no candidate fits): every candidate whose runs all lie on one side of the case
     value.  The mirrored runs of a case are the same for every data set, so a shared runs
     directory makes them once.  Returns the names that got one."""
-    from scipy.stats import chi2 as chi2_dist
     from fempic.study import runner as runs
-    level = float(chi2_dist.isf(CAUSE_P / max(1, n_all), 1))
+    level = cause_level(n_all)
     jobs, who = [], []
     for n, q0 in cands.items():
         r, e = results[n], EFFECTS[n]
