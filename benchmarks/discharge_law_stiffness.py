@@ -8,10 +8,11 @@ phi = tau_p of the step.  A result of the rheology should therefore not depend o
 is small; this benchmark measures whether the silo's m_dot ~ W^a H^b does.  Per p_s: fill
 heights H_tot = 0.07 and 0.17 m at W = 8 mm and at W = 16 mm (b at each width: the 8 mm
 orifice is 3.2 of the reduced case's 2.5 mm cells, the 16 mm one 6.4), and W = 8 and 16 mm at
-H_tot = 0.07 m (a), each run
-`--end` seconds with the last `--window` averaged (the test's 0.8 s and 0.6 s reach a steady
-flux at p_s = 100 but not below it: at p_s = 10 the short silo's flux settles only after
-~0.8 s).
+H_tot = 0.07 m (a), each run `--end` seconds with the last `--window` averaged in every run
+(time.sample_from = "window": the quasi-steady detector would start the average late where
+the flux swings by more than its 10 %, as the wide silo's does in 2.5 mm cells, and average
+each silo over another window).  The test's 0.8 s and 0.6 s reach a steady flux at p_s = 100
+but not below it: at p_s = 10 the short silo's flux settles only after ~0.8 s.
 
     python benchmarks/discharge_law_stiffness.py [--p-s 100,10,1] [--end 2.0] [--window 1.0]
                                                  [--set KEY=VALUE ...] [--out DIR]
@@ -44,7 +45,7 @@ def granular_silo(p_s, end, window, sets=()):
                              "observe.lines_y=[0.03]"])
     silo = apply_overrides(base, {"frictional.model": "mu_i", "packing.eps_sub": 0.8,
                                   "walls.mu_w": 0.3, "stress.p_s": p_s, "time.end": end,
-                                  "time.sample_window": window})
+                                  "time.sample_window": window, "time.sample_from": "window"})
     return apply_overrides(silo, list(sets)) if sets else silo
 
 
