@@ -173,6 +173,21 @@ def flux_window(case, t_end):
     return min(max(case.time.sample_window / 10.0, 10 * case.time.dt), t_end / 4.0)
 
 
+def late_start_note(t0, t_end, sample_window):
+    """The note a run gets when its average starts so late (at the detected quasi-steady time
+    t0) that less than half of its sample window is averaged: the few windows left are a noisy
+    mean, and over another time than a sibling run's (a flux that swings by more than the
+    detector's 10 % is quasi-steady only over its last few windows).  None otherwise."""
+    window = t_end - max(0.0, t_end - sample_window)       # the sample window this run has
+    if t0 <= t_end - window + 1e-12 or t_end - t0 >= 0.5 * window - 1e-12:
+        return None
+    return (f"m_dot and the profiles are averaged from the detected quasi-steady time "
+            f"{t0:.3g} s, over {t_end - t0:.3g} s of the {window:g} s sample window: before it "
+            "the flux's windows differ from its final mean by more than 10 % (a start-up not "
+            "over, or a flux that swings); time.sample_from = \"window\" averages over the whole "
+            "sample window")
+
+
 def summarise(sim: Simulation, observer: Observer, wall_time):
     """The run's figures (rank 0 computes; the dict is broadcast)."""
     case, comm = sim.case, sim.comm
@@ -204,7 +219,8 @@ def summarise(sim: Simulation, observer: Observer, wall_time):
         out = dict(mass_flux=flux["mass_flux"], mass_flux_err=flux.get("mass_flux_err"),
                    k=k["k"], k_detail=k, zones=zones, over_packing=observer.over_packing(t0),
                    quasi_steady=dict(report, t_start_used=t0, reached=bool(t_qs is not None)),
-                   sampling_window=[t0, t_end], profiles=rows, field=field)
+                   sampling_window=[t0, t_end], profiles=rows, field=field,
+                   notes=[n for n in [late_start_note(t0, t_end, case.time.sample_window)] if n])
     out = comm.bcast(out, root=0)
     mb = sim.mass_balance()
     n_cells = sim.domain.mesh.topology.index_map(sim.gdim).size_global
@@ -216,7 +232,7 @@ def summarise(sim: Simulation, observer: Observer, wall_time):
         parcels=mb["parcels"]["inside"], cells=int(n_cells), steps=sim.nstep, time=sim.t,
         ranks=comm.size, wall_time_s=wall_time, timing=dict(sim.timing),
         mass_balance=mb, stats=dict(sim.stats), solver=sim.health.summary(),
-        notes=list(sim.notes), case=case_to_dict(case))
+        notes=list(sim.notes) + out["notes"], case=case_to_dict(case))
     return summary, out["profiles"], out["field"]
 
 

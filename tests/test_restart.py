@@ -117,6 +117,20 @@ def test_the_window_rule_sets_where_the_averaging_starts(tmp_path):
     assert s["window"]["mass_flux"] > 0
 
 
+def test_an_average_over_less_than_half_the_sample_window_is_noted():
+    """The wide mu(I) silo of tests/test_discharge_law.py swings by ~30 % between its 0.06 s
+    windows of m_dot, and the detector found it quasi-steady from 0.63 s of 0.8: an average
+    over 0.17 s of the 0.6 s sample window, which summary.json's notes say (and how to average
+    over all of it); a start at the window's own start, or one that leaves at least half of
+    it, or a run shorter than its window, gets no note."""
+    from fempic.run import late_start_note
+    note = late_start_note(0.63, 0.8, 0.6)
+    assert "0.63 s" in note and "0.17 s of the 0.6 s" in note and 'sample_from = "window"' in note
+    assert late_start_note(0.2, 0.8, 0.6) is None and late_start_note(0.5, 0.8, 0.6) is None
+    assert late_start_note(0.0, 0.02, 0.05) is None
+    assert "0.005 s of the 0.02 s" in late_start_note(0.015, 0.02, 0.05)
+
+
 def test_restart_on_two_ranks(tmp_path):
     mpirun = shutil.which("mpirun")
     if mpirun is None:
