@@ -16,8 +16,10 @@ one runs directory for all (base, re-seed and probes made once).
         [--sample-window 0.05] [--refine 2] [--max-runs 2] [--out DIR]
 
 Reports the false-alarm rate (null data sets given a cause), the detection rate (the effect
-named), the coverage (truth within 2 stderr of the fitted value, over the detections) and the
-Wilson 95 % interval of each; the markdown table, then one JSON object on the last line.
+named), how many of the misses name the effect among the candidates confounded with the cause
+(the report's own warning that the attribution is uncertain), the coverage (truth within 2
+stderr of the fitted value, over the detections) and the Wilson 95 % interval of each; the
+markdown table, then one JSON object on the last line.
 12-35 min on 2 cores with the defaults, ~45 min with `--end 0.2 --sample-window 0.1`.
 """
 from __future__ import annotations
@@ -102,7 +104,10 @@ def main(argv=None):
         rs = [r for r in rows if r["effect"] == name]
         det = [r for r in rs if r["cause"] == name]
         cov = [r for r in det if r["covered"]]
+        # a miss that the report flags: the truth among the candidates confounded with the cause
+        flagged = [r for r in rs if r["cause"] != name and name in r["confounded_with"]]
         out[name] = dict(n=len(rs), detected=len(det), detection=len(det) / max(1, len(rs)),
+                         misses_flagged=len(flagged),
                          detection_ci95=wilson(len(det), len(rs)), covered=len(cov),
                          coverage=len(cov) / max(1, len(det)),
                          coverage_ci95=wilson(len(cov), len(det)),
@@ -118,6 +123,8 @@ def main(argv=None):
         print(f"| {e['n']} with {name} {EFFECTS[name]} | detected {e['detected']} | "
               f"{e['detection']:.2f} | {e['detection_ci95'][0]:.2f}-"
               f"{e['detection_ci95'][1]:.2f} | >= 0.90 |")
+        print(f"| | misses with {name} reported confounded with the cause "
+              f"{e['misses_flagged']} of {e['n'] - e['detected']} | | | |")
         print(f"| | truth within 2 stderr {e['covered']} of {e['detected']} | "
               f"{e['coverage']:.2f} | {e['coverage_ci95'][0]:.2f}-{e['coverage_ci95'][1]:.2f} "
               f"| >= 0.85 |")

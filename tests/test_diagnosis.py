@@ -141,6 +141,30 @@ def test_linear_fit_recovers_the_step_of_a_linear_response():
         assert metric.chi2(model) == pytest.approx(0.0, abs=1e-18)
 
 
+def test_a_minimum_that_the_runs_noise_does_not_bound_on_one_side_is_not_a_bracket():
+    """diagnosis._unresolved_side on a response linear in u with the data at u = 0: chi^2(u) =
+    A u^2, A = 20 (10 fit points, each 0.004 per unit u against sigma = sqrt(0.002^2 +
+    (0.01 * 0.2)^2)), and a run's chance in chi^2 from its own noise (half of C) sd =
+    sqrt(4 * chi2 / 2 - 2 * 10 / 4).  With runs at 0.5, 0.6 and 2 and the minimum placed at
+    0.55 (chi^2 6.05), the run at 2 lies 74 above it, 6 of its sd (12.4): resolved; the runs at
+    0.6 (+1.15, sd 3.1) and 0.5 (below) are not, and no run below 0.5 is: the minimum may lie
+    further down, and the run to make is the one at 2 mirrored about 0.55, -0.9.  A run at
+    -1.5 (+39, sd 9.2) bounds that side too: no run is asked for; nor where the runs' own noise
+    (s_sim 0.2: sd 4.5 against chi^2 differences below 0.4) leaves every run within it."""
+    v = -0.2 * np.ones(20)
+    d = 0.004 * np.ones(20)
+    for s_sim, us, want in ((0.01, (0.5, 0.6, 2.0), -0.9), (0.01, (-1.5, 0.6, 2.0), None),
+                            (0.2, (0.5, 0.6, 2.0), None)):
+        pts = fit.Points(_points(v, 0.002))
+        metric = fit.Metric(pts, s_sim, 0.0, 0.0)
+        evals = [(u, fit.Model(v + u * d, 100.0)) for u in us]
+        c = metric.chi2(fit.Model(v + 0.55 * d, 100.0))
+        if s_sim == 0.01:
+            assert c == pytest.approx(20 * 0.55 ** 2, rel=1e-9)
+        got = diagnosis._unresolved_side(evals, metric, 0.55, c, tol=0.05)
+        assert got == (None if want is None else pytest.approx(want, abs=1e-12)), (s_sim, us)
+
+
 def test_the_chance_in_chi2_from_the_models_own_noise():
     """fit.chi2_noise_var against Monte Carlo: 40 points, P = C^-1 of a diagonal-plus-level
     covariance, model noise S (a third of C's diagonal plus the level mode), a fixed miss r0.

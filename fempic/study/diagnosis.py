@@ -158,6 +158,7 @@ def compare_cmd(args):
 CAUSE_P = 0.01                  # a cause must beat chance at this level over all candidates
 CONFOUND_CHI2 = 3.841           # scipy.stats.chi2.ppf(0.95, 1): indistinguishable from the best
 CONFOUND_Z = 1.645              # or within this many chi2_sd (runs' chance), one-sided 95 %
+RESOLVE_Z = 2.0                 # a run's chi^2 this many chi2_sd above a minimum resolves it
 MAX_MEMBERS = 8                 # the largest seed ensemble `--ensemble auto` makes of a model
 MAX_WINDOW = 4                  # the longest sample window `--window auto` makes, x the case's
 
@@ -458,12 +459,14 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     # 4. refine the best solver candidates with real runs
     order = sorted(cands, key=lambda n: results[n]["chi2"])[:max(0, refine)]
     dof = max(1, n_fit - 1)
+    from scipy.stats import chi2 as chi2_dist
+    poor = float(chi2_dist.isf(CAUSE_P, dof))       # chi^2 above this: not a fit
 
     def one(n, sub=None):
         how = run if sub is None else runs.ensemble_runner(runs.runner(sub, reuse=True),
                                                            members, sub)
         return _refine(n, results[n], case, pts, metric, runs_dir, how, max_runs, log, failed,
-                       camera, members)
+                       camera, members, poor=poor)
 
     def refine_all(order):
         if not order:
@@ -485,8 +488,6 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     # seen may hold the answer (a response that is not monotonic: one side can fit the
     # profile's shape while the other fits its level); every solver candidate whose runs lie
     # on one side gets the mirrored run, and the best of them are refined from there
-    from scipy.stats import chi2 as chi2_dist
-    poor = float(chi2_dist.isf(CAUSE_P, dof))
     if refine > 0 and results and min(r["chi2"] for r in results.values()) > poor:
         mirrored = _mirror_probes(results, cands, probes, case, pts, metric, runs_dir,
                                   batch_run, log, failed, camera, chi2_0, n_all=len(results),
@@ -838,10 +839,30 @@ def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_ru
     return [n for n, _ in who]
 
 
+def _unresolved_side(evals, metric, u, c, tol):
+    """The run to make when the minimum u (chi^2 c) of the model through the runs `evals` is
+    not resolved on one side: no run on that side has a chi^2 above c by more than
+    RESOLVE_Z of its own run noise (chi2_sd), while a run on the other side has.  The runs
+    there could have swapped with the one at the minimum by chance, so the minimum may lie
+    further out: the run mirrored about u from the nearest resolved run on the other side (at
+    least tol beyond the outermost run).  None when both sides are resolved, or neither is."""
+    above = {ue: metric.chi2(m) - c > RESOLVE_Z * metric.chi2_sd(m) for ue, m in evals}
+    side = {s: sorted((ue for ue in above if (ue - u) * s > 0), key=lambda ue: abs(ue - u))
+            for s in (-1, 1)}
+    res = {s: next((ue for ue in side[s] if above[ue]), None) for s in (-1, 1)}
+    for s in (-1, 1):
+        if res[s] is None and res[-s] is not None:
+            out = max([abs(ue - u) for ue in side[s]], default=0.0) + tol
+            return u + s * max(abs(res[-s] - u), out)
+    return None
+
+
 def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed, camera=None,
-            members=1):
+            members=1, poor=math.inf):
     """Stage 3 for one solver candidate: runs at the piecewise-linear model's minimum.  A run
-    that fails twice ends the refinement at the runs made (noted in `failed`)."""
+    that fails twice ends the refinement at the runs made (noted in `failed`).  A minimum at a
+    run that is not a fit (chi^2 above `poor`), and that the runs' noise does not bound on one
+    side, gets the run beyond it there (`_unresolved_side`)."""
     from fempic.study import runner as runs
     e = EFFECTS[n]
     lo_u, hi_u = e.u_bounds()
@@ -850,19 +871,25 @@ def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed, cam
     n_runs = res["runs"]
     tol = 0.03 * (hi_u - lo_u)
     for _ in range(max_runs):
-        u, _c = model_minimum(evals, metric, lo_u, hi_u)
+        u, c_min = model_minimum(evals, metric, lo_u, hi_u)
         us = [ue for ue, _ in evals]
         k = int(np.argmin([abs(u - ue) for ue in us]))
         if abs(u - us[k]) < tol:
             # the minimum at a run: done if runs bracket it; at the outermost run the model
             # beyond is the last interval's extrapolation, so the run half that interval
-            # further out brackets it
+            # further out brackets it; where that is no fit and the runs' noise leaves one
+            # side unbounded, the run beyond it there (the further of the two)
+            nxt = []
             if k == 0 and len(us) > 1 and us[0] - lo_u > tol:
-                u = max(lo_u, us[0] - 0.5 * (us[1] - us[0]))
+                nxt.append(max(lo_u, us[0] - 0.5 * (us[1] - us[0])))
             elif k == len(us) - 1 and len(us) > 1 and hi_u - us[-1] > tol:
-                u = min(hi_u, us[-1] + 0.5 * (us[-1] - us[-2]))
-            else:
+                nxt.append(min(hi_u, us[-1] + 0.5 * (us[-1] - us[-2])))
+            beyond = _unresolved_side(evals, metric, u, c_min, tol) if c_min > poor else None
+            if beyond is not None:
+                nxt.append(float(np.clip(beyond, lo_u, hi_u)))
+            if not nxt:
                 break
+            u = max(nxt, key=lambda un: min(abs(un - ue) for ue in us))
             if min(abs(u - ue) for ue in us) < tol:
                 break
         q = e.from_u(u)
