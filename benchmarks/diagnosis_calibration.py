@@ -13,7 +13,8 @@ piv_scale 0.85 and 1.15 against 1), and two strengths of a missing physics term 
 one runs directory for all (base, re-seed and probes made once).
 
     python benchmarks/diagnosis_calibration.py [--null 20] [--per-effect 10] [--end 0.1]
-        [--sample-window 0.05] [--refine 2] [--max-runs 2] [--out DIR]
+        [--sample-window 0.05] [--refine 2] [--max-runs 2] [--window auto|F]
+        [--candidates N1,N2] [--only EFFECT,...] [--out DIR]
 
 Reports the false-alarm rate (null data sets given a cause), the detection rate (the effect
 named), how many of the misses name the effect among the candidates confounded with the cause
@@ -60,8 +61,23 @@ def main(argv=None):
     ap.add_argument("--refine", type=int, default=2, help="diagnose's --refine (the tests' 2)")
     ap.add_argument("--max-runs", type=int, default=2,
                     help="diagnose's --max-runs (the tests' 2)")
+    ap.add_argument("--window", default="auto",
+                    help="diagnose's --window: auto (the tests' default) or a factor, 1: the case's")
+    ap.add_argument("--candidates", default=None,
+                    help="diagnose's --candidates, comma-separated (default: all that apply)")
+    ap.add_argument("--only", default=None,
+                    help="diagnose only the data sets of these effects (comma-separated, "
+                    "'none' for the null sets); each keeps its seeds")
     ap.add_argument("--out", type=Path, default=Path("results/diagnosis_calibration"))
     args = ap.parse_args(argv)
+    try:
+        window = "auto" if args.window == "auto" else int(args.window)
+    except ValueError:
+        ap.error(f"--window {args.window!r}: allowed: auto or a whole factor >= 1")
+    names = args.candidates.split(",") if args.candidates else None
+    only = set(args.only.split(",")) if args.only else None
+    if only and not only <= set(EFFECTS) | {"none"}:
+        ap.error(f"--only {args.only!r}: allowed: none, " + ", ".join(EFFECTS))
     t0 = time.time()
     tiny = [f"time.end={args.end:g}", f"time.sample_window={args.sample_window:g}",
             "mesh.size=0.004"]
@@ -69,19 +85,21 @@ def main(argv=None):
     sets = [("none", None, {})] * args.null
     for name, truths in EFFECTS.items():
         sets += [(name, truths[i % 2], {name: truths[i % 2]}) for i in range(args.per_effect)]
+    keep = [i for i, (name, _, _) in enumerate(sets) if only is None or name in only]
     jobs = [(diagnosis.apply_effects(apply_overrides(case, {"particles.seed": 1000 + i}),
-                                     split_effects(eff)[0]), args.out / "truth" / f"{i:03d}")
-            for i, (_, _, eff) in enumerate(sets)]
+                                     split_effects(sets[i][2])[0]), args.out / "truth" / f"{i:03d}")
+            for i in keep]
     truths = runner.run_many(jobs, log=print, reuse=True)  # an earlier call's runs are kept
     rows = []
-    for i, ((name, q, eff), r) in enumerate(zip(sets, truths)):
+    for i, r in zip(keep, truths):
+        name, q, eff = sets[i]
         cols, meta = diagnosis.camera_sample(
             diagnosis.profile_rows(Path(r["run_dir"])), r["m_dot"], 0.02,
             np.random.default_rng(5000 + i), camera=split_effects(eff)[1],
             mass_flux_err=r["m_dot_err"])
         rep = diagnosis.diagnose(case, MeasuredData(meta=meta, columns=cols),
                                  args.out / "diag" / f"{i:03d}", refine=args.refine,
-                                 max_runs=args.max_runs,
+                                 max_runs=args.max_runs, names=names, window=window,
                                  runs_dir=args.out / "runs", log=lambda s: None)
         f = rep["fitted"].get(rep["cause"], {})
         row = dict(i=i, effect=name, truth=q, cause=rep["cause"], value=f.get("value"),
@@ -116,10 +134,13 @@ def main(argv=None):
                                    for q in EFFECTS[name]})
     fa = out["false_alarm"]
     print("\n| data sets | what | rate | 95 % interval | goal |\n|---|---|---|---|---|")
-    print(f"| {fa['n']} with no effect | false alarms {fa['k']} | {fa['rate']:.2f} | "
-          f"{fa['ci95'][0]:.2f}-{fa['ci95'][1]:.2f} | <= 0.05 |")
+    if fa["n"]:
+        print(f"| {fa['n']} with no effect | false alarms {fa['k']} | {fa['rate']:.2f} | "
+              f"{fa['ci95'][0]:.2f}-{fa['ci95'][1]:.2f} | <= 0.05 |")
     for name in EFFECTS:
         e = out[name]
+        if not e["n"]:          # left out by --only
+            continue
         print(f"| {e['n']} with {name} {EFFECTS[name]} | detected {e['detected']} | "
               f"{e['detection']:.2f} | {e['detection_ci95'][0]:.2f}-"
               f"{e['detection_ci95'][1]:.2f} | >= 0.90 |")
@@ -130,6 +151,7 @@ def main(argv=None):
               f"| >= 0.85 |")
     print(json.dumps({"benchmark": "diagnosis_calibration", "case": "cylinder_small",
                       "tiny": tiny, "refine": args.refine, "max_runs": args.max_runs,
+                      "window": window, "candidates": names, "only": args.only,
                       "wall_s": time.time() - t0, "rates": out, "rows": rows}))
 
 
