@@ -178,7 +178,7 @@ def late_start_note(t0, t_end, sample_window):
     t0) that less than half of its sample window is averaged: the few windows left are a noisy
     mean, and over another time than a sibling run's (a flux that swings by more than the
     detector's 10 % is quasi-steady only over its last few windows).  None otherwise."""
-    window = t_end - max(0.0, t_end - sample_window)       # the sample window this run has
+    window = min(sample_window, t_end)      # the sample window this run has
     if t0 <= t_end - window + 1e-12 or t_end - t0 >= 0.5 * window - 1e-12:
         return None
     return (f"m_dot and the profiles are averaged from the detected quasi-steady time "
