@@ -96,7 +96,7 @@ def main(argv=None):
         cols, meta = diagnosis.camera_sample(
             diagnosis.profile_rows(Path(r["run_dir"])), r["m_dot"], 0.02,
             np.random.default_rng(5000 + i), camera=split_effects(eff)[1],
-            mass_flux_err=r["m_dot_err"])
+            mass_flux_err=r["m_dot_err"], averaging_time=r["averaging_time"])
         rep = diagnosis.diagnose(case, MeasuredData(meta=meta, columns=cols),
                                  args.out / "diag" / f"{i:03d}", refine=args.refine,
                                  max_runs=args.max_runs, names=names, window=window,

@@ -39,7 +39,8 @@ def main(argv=None):
     for (n, e), r in zip(SETS.items(), res):
         cols, meta = diagnosis.camera_sample(diagnosis.profile_rows(Path(r["run_dir"])),
                                              r["m_dot"], 0.02, np.random.default_rng(9),
-                                             mass_flux_err=r["m_dot_err"])
+                                             mass_flux_err=r["m_dot_err"],
+                                             averaging_time=r["averaging_time"])
         rep = diagnosis.diagnose(case, MeasuredData(meta=meta, columns=cols), args.out / n,
                                  refine=2, max_runs=2, runs_dir=args.runs or args.out / "runs",
                                  log=lambda s: None, resolution_check=args.resolution_check)

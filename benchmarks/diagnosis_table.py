@@ -54,7 +54,8 @@ def main(argv=None):
         r = done[src]
         cols, meta = diagnosis.camera_sample(diagnosis.profile_rows(Path(r["run_dir"])),
                                              r["m_dot"], 0.02, np.random.default_rng(rng),
-                                             camera=cam, mass_flux_err=r["m_dot_err"])
+                                             camera=cam, mass_flux_err=r["m_dot_err"],
+                                             averaging_time=r["averaging_time"])
         data[n] = MeasuredData(meta=meta, columns=cols)
     out, lines = {}, []
     for n in rows:

@@ -81,7 +81,8 @@ if comm.rank == 0:
     rows = diagnosis.profile_rows(out / "truth")
     cols, meta = diagnosis.camera_sample(rows, r["m_dot"], args.noise, np.random.default_rng(5),
                                          camera=split_effects(hidden)[1],
-                                         mass_flux_err=r["m_dot_err"])
+                                         mass_flux_err=r["m_dot_err"],
+                                         averaging_time=r["averaging_time"])
     meta["effects"] = args.effect
     write_measured(out / "hidden.csv", cols, meta)
 comm.Barrier()

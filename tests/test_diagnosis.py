@@ -376,13 +376,15 @@ def hidden(tmp_path_factory):
         rows = diagnosis.profile_rows(Path(r["run_dir"]))
         cols, meta = diagnosis.camera_sample(rows, r["m_dot"], 0.02, np.random.default_rng(5),
                                              camera=split_effects(eff)[1],
-                                             mass_flux_err=r["m_dot_err"])
+                                             mass_flux_err=r["m_dot_err"],
+                                             averaging_time=r["averaging_time"])
         data[name] = MeasuredData(meta=meta, columns=cols)
         if name == "side_wall_friction=0.3":
             cols, meta = diagnosis.camera_sample(rows, r["m_dot"], 0.02,
                                                  np.random.default_rng(6),
                                                  camera={"piv_offset": 0.002},
-                                                 mass_flux_err=r["m_dot_err"])
+                                                 mass_flux_err=r["m_dot_err"],
+                                                 averaging_time=r["averaging_time"])
             data["side_wall_friction=0.3+piv_offset=0.002"] = MeasuredData(meta=meta,
                                                                            columns=cols)
     return case, data, out
@@ -505,7 +507,12 @@ def test_the_models_discretisation_error_is_not_a_cause(hidden, tmp_path):
     4 mm case with --resolution-check 1.6 (its base run again at 2.5 mm, dt / 1.6; the
     difference a free direction).  Without the check the no-effect data are given a cause
     (diameter, held-out Delta 0.161 -> 0.072: benchmarks/diagnosis_fine_data.py); with it the
-    cause is "none", and mu_w is named within 3 stderr or 10 % of 0.3."""
+    cause is "none", and mu_w is named within 3 stderr or 10 % of 0.3.  The no-effect data are
+    diagnosed with every candidate; the mu_w data without the four solver candidates that
+    score worst on them with every candidate (beta, frictional_stress, eps_cp, r_n: chi^2
+    1435-2057 against side_wall_friction's 122 and the case's 2075): nothing fits within the
+    runs' noise there, so step 4 refines every candidate in turn, and those four only cost
+    runs (ten of the 22 refining runs)."""
     from fempic.study import runner
     case, _, out = hidden
     fine = apply_overrides(case, {"mesh.size": 0.0025, "time.dt": 2.5e-4,
@@ -513,14 +520,18 @@ def test_the_models_discretisation_error_is_not_a_cause(hidden, tmp_path):
     sets = {"none": {}, "side_wall_friction=0.3": {"side_wall_friction": 0.3}}
     runs = runner.run_many([(diagnosis.apply_effects(fine, e), tmp_path / n)
                             for n, e in sets.items()], log=lambda s: None)
+    names = {"none": None, "side_wall_friction=0.3": [
+        "p_s", "r_t", "diameter", "side_wall_friction", "granular_rheology", "piv_scale",
+        "piv_offset", "piv_window"]}
     reps = {}
     for n, r in zip(sets, runs):
         cols, meta = diagnosis.camera_sample(diagnosis.profile_rows(Path(r["run_dir"])),
                                              r["m_dot"], 0.02, np.random.default_rng(9),
-                                             mass_flux_err=r["m_dot_err"])
+                                             mass_flux_err=r["m_dot_err"],
+                                             averaging_time=r["averaging_time"])
         reps[n] = diagnosis.diagnose(case, MeasuredData(meta=meta, columns=cols),
-                                     tmp_path / f"d_{n}", refine=2, max_runs=2,
-                                     runs_dir=out / "runs", log=lambda s: None,
+                                     tmp_path / f"d_{n}", names=names[n], refine=2,
+                                     max_runs=2, runs_dir=out / "runs", log=lambda s: None,
                                      resolution_check=1.6)
     print("\n", {n: (r["cause"], r["fitted"], r["noise"]["discretisation"])
                  for n, r in reps.items()})
@@ -769,6 +780,32 @@ def test_a_longer_window_is_tried_on_the_base_pair_and_kept_only_if_it_averages(
     else:
         assert nz["window_factor"] == 1 and nz["s_sim_one_run"] == nz["s_sim_case_window"]
         assert "the case's window was kept" in diagnosis.report_md(rep, "case.toml")
+
+
+def test_the_runs_are_averaged_over_no_more_time_than_the_data_were(hidden, tmp_path):
+    """The precise data of the test above (one run 10x noisier than they are) saying that they
+    were averaged over the case's own 0.05 s (`averaging_time`, as `fempic synthesize` writes
+    it): `--window auto` does not lengthen the runs' window past it (a flow that still settles
+    would be compared over another stretch than the data's), so no longer window is tried, and
+    the report says why; the noise is left to the ensemble (here 1 member: short by the
+    factor it reports)."""
+    from fempic.study.effects import split_effects
+    case, data, out = hidden
+    rows = diagnosis.profile_rows(out / "truth" / "p_s=10")
+    cols, meta = diagnosis.camera_sample(rows, data["p_s=10"].meta["mass_flux"], 0.001,
+                                         np.random.default_rng(9),
+                                         camera=split_effects({"p_s": 10.0})[1],
+                                         averaging_time=case.time.sample_window)
+    precise = MeasuredData(meta=meta, columns=cols)
+    assert precise.averaging_time == case.time.sample_window
+    rep = diagnosis.diagnose(case, precise, tmp_path / "o", names=["p_s"], refine=0,
+                             max_runs=0, runs_dir=out / "runs", log=lambda s: None, ensemble=1,
+                             max_window=2)
+    nz = rep["noise"]
+    assert nz["s_sim_case_window"] > 2 * nz["data_error"]     # a longer window would be asked
+    assert nz["window_factor"] == 1 and nz["window_tried"] is None
+    assert nz["window_longest"] == 1 and nz["data_averaging_time"] == case.time.sample_window
+    assert "The data were averaged over 0.05 s" in diagnosis.report_md(rep, "case.toml")
 
 # ------------------------------------------------------------ data that no MP-PIC model made
 # The DEM of tests/data/dem_plate (LIGGGHTS, 2 mm beads round a plate, the real 32 mm slot,

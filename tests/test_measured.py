@@ -129,10 +129,12 @@ def test_profiles_csv_round_trip(tmp_path):
 def test_measured_csv_reading_and_errors(tmp_path):
     p = tmp_path / "m.csv"
     p.write_text("# mass_flux = 261.0            (kg/(m^2 s), optional)\n# source = rig\n"
+                 "# averaging_time = 10   (s)\n"
                  "y,x,vy,vy_err,note\n0.200,-0.0750,-0.1512,0.0040,edge\n"
                  "0.200,-0.0700,-0.1620,,mid\n")
     md = read_measured(p)
     assert md.mass_flux == 261.0 and md.mass_flux_err is None and md.meta["source"] == "rig"
+    assert md.averaging_time == 10.0
     assert np.isnan(md["vy_err"][1]) and list(md["note"]) == ["edge", "mid"]
     p.write_text("# c\ny,x,vx\n0.2,0.0,0.1\n")
     with pytest.raises(MeasuredDataError, match=r"m\.csv:2: .*missing required column.*'vy'"):

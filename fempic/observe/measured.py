@@ -51,6 +51,9 @@ class MeasuredData:
     mass_flux = property(lambda self: self._float("mass_flux"),
                          doc="apparent mass flux from '# mass_flux = ...', kg/(m^2 s), or None")
     mass_flux_err = property(lambda self: self._float("mass_flux_err"))
+    averaging_time = property(lambda self: self._float("averaging_time"),
+                              doc="the time the data were averaged over, s, from "
+                                  "'# averaging_time = ...', or None")
 
     def _float(self, key):
         v = self.meta.get(key)

@@ -126,9 +126,11 @@ def synthesize_cmd(args):
     with tempfile.TemporaryDirectory() as tmp:
         summary = _run(case, Path(tmp))
         if MPI.COMM_WORLD.rank == 0:
+            t0, t1 = summary["sampling_window"]
             cols, meta = camera_sample(profile_rows(Path(tmp)), summary["mass_flux"], args.noise,
                                        np.random.default_rng(args.seed), camera=camera,
-                                       mass_flux_err=summary["mass_flux_err"])
+                                       mass_flux_err=summary["mass_flux_err"],
+                                       averaging_time=t1 - t0)
             meta["effects"] = ",".join(f"{k}={v}" for k, v in args.effects.items()) or "none"
             write_measured(args.output, cols, meta)
     return 0
@@ -234,8 +236,9 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     the model's own discretisation error, is a free direction of the metric (no candidate is
     credited for what a finer model would change); window: the
     sample window of every run, as a whole factor F on the case's (`extended_case`), "auto"
-    (F = ceil((s_sim / s_data)^2), at most max_window, s_sim the simulation's point noise
-    measured on the base and its re-seed: what brings a stationary noise, which falls as
+    (F = ceil((s_sim / s_data)^2), at most max_window and at most the data's own averaging
+    time over the case's window (`MeasuredData.averaging_time`), s_sim the simulation's point
+    noise measured on the base and its re-seed: what brings a stationary noise, which falls as
     1 / sqrt(window), below the data's own error; tried on the base and its re-seed, each
     continued from its checkpoint, and kept for every run only if t_run(F) s_F^2 <
     t_run(1) s_1^2) or a factor; ensemble: the seed ensemble each model evaluation averages,
@@ -335,7 +338,18 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     # run, then a seed ensemble for every model evaluation, when one run is noisier than the data
     s_data = data_error(pts)
     s_case = s_single = s_one_run(jobs, sums)
-    w = members_for(s_case, s_data, max_window) if window == "auto" else window
+    # the model is averaged over no more time than the data were (their averaging_time, when
+    # they give it): a flow still settling over the data's stretch is compared with the same
+    # stretch, and its noise averaged by seed ensembles instead
+    t_data, longest = measured.averaging_time, max_window
+    if window == "auto" and t_data is not None:
+        longest = max(1, min(max_window, int(math.floor(t_data / case.time.sample_window
+                                                        + 1e-9))))
+    w = members_for(s_case, s_data, longest) if window == "auto" else window
+    if window == "auto" and t_data is not None and longest < max_window and \
+            members_for(s_case, s_data, max_window) > longest:
+        log(f"diagnose: the data were averaged over {t_data:g} s: the sample window is at "
+            f"most {longest}x the case's ({case.time.sample_window:g} s)")
     tried = None
     if w > 1 and window == "auto":
         # tried on the base and its re-seed first: a state that lasts longer than the run (a
@@ -599,6 +613,8 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         noise=dict(s_sim=s_sim, s_sim_m_dot=s_sim_m, s_level=s_level, discretisation=disc,
                    s_sim_one_run=s_single, s_sim_ensemble_pair=s_pair, data_error=s_data,
                    members=members, window_factor=w, sample_window=case.time.sample_window,
+                   data_averaging_time=t_data, window_longest=longest if window == "auto"
+                   else w,
                    s_sim_case_window=s_case, window_tried=tried, windows=windows,
                    point_noise=dict(median=float(np.median(s_point[pts.fit])),
                                     max=float(np.max(s_point[pts.fit])),
@@ -933,6 +949,12 @@ def _noise_md(noise):
     elif K > 1:
         each += f" (one run: {s1:.3g})"
     tried, after = noise.get("window_tried"), ""
+    t_data, longest = noise.get("data_averaging_time"), noise.get("window_longest")
+    if t_data is not None and longest is not None and s0 is not None and sd and \
+            s0 > sd and math.ceil((s0 / sd) ** 2 - 1e-9) > longest:
+        after += (f" The data were averaged over {t_data:.3g} s, so no run is averaged over "
+                  f"more than {longest}x the case's window ({T:.3g} s): a flow still settling "
+                  "is compared over the data's own stretch.")
     if tried and not tried["pays"]:
         after += (f" A {tried['factor']}x longer window, tried on the base and its re-seed, "
                   f"gave one run's s_sim {tried['s_sim']:.3g} against {s0:.3g} over the "

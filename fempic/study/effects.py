@@ -213,7 +213,8 @@ def camera_view(x_sim, v_sim, x, scale=1.0, offset=0.0, window=0.0, n_sub=41):
     return scale * mean
 
 
-def camera_sample(rows, mass_flux, noise, rng, camera=None, mass_flux_err=0.0):
+def camera_sample(rows, mass_flux, noise, rng, camera=None, mass_flux_err=0.0,
+                  averaging_time=None):
     """Measured-data columns and metadata from profile rows, seen through the camera effects
     `camera` ({piv_scale, piv_offset, piv_window}: eq. M1) and with relative Gaussian noise.
 
@@ -226,6 +227,9 @@ def camera_sample(rows, mass_flux, noise, rng, camera=None, mass_flux_err=0.0):
     much, as a weighing over a finite window does, so the data's error is the two together,
     sqrt((noise m_dot)^2 + mass_flux_err^2).  Without it a run with a flux burst gives data
     whose m_dot pins a level the flow does not have.
+
+    `averaging_time` (s), the length of the run's sample window, goes into the metadata
+    (`averaging_time`): what the data's averages are over.
     """
     camera = dict(camera or {})
     if camera:
@@ -252,4 +256,6 @@ def camera_sample(rows, mass_flux, noise, rng, camera=None, mass_flux_err=0.0):
     m_err = math.hypot(noise * abs(mass_flux), float(mass_flux_err or 0.0))
     meta = {"mass_flux": float(m), "mass_flux_err": float(m_err),
             "source": "fempic synthesize"}
+    if averaging_time is not None:
+        meta["averaging_time"] = float(averaging_time)
     return cols, meta

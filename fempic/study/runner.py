@@ -70,8 +70,9 @@ def run_summary(summary: Mapping[str, Any], profile=None, run_dir=None) -> dict:
 
     Returns {m_dot, m_dot_err, k, v_peak, v_far, stagnant_area, stagnant_height, cap_v_frac
     (the cap's slowest rim cell / v_far), slip_width,
-    separation_area, separation_length, quasi_steady, t_start, lost_kg, parcels, wall_time_s,
-    run_dir, profile_x, profile_vy}; a missing zone gives NaN.
+    separation_area, separation_length, quasi_steady, t_start, averaging_time (the time m_dot
+    and the profiles are averaged over, s), lost_kg, parcels, wall_time_s, run_dir, profile_x,
+    profile_vy}; a missing zone gives NaN.
     """
     kd = summary.get("k_detail") or {}
     z = summary.get("zones") or {}
@@ -88,6 +89,7 @@ def run_summary(summary: Mapping[str, Any], profile=None, run_dir=None) -> dict:
         separation_area=num(se.get("area")),
         separation_length=num(se.get("length")), quasi_steady=bool(qs.get("reached", False)),
         t_start=num(qs.get("t_start_used")),
+        averaging_time=num(summary.get("time")) - num(qs.get("t_start_used")),
         lost_kg=num((summary.get("mass_balance") or {}).get("lost")),
         parcels=int(summary.get("parcels", 0) or 0), wall_time_s=num(summary.get("wall_time_s")),
         run_dir=None if run_dir is None else str(run_dir),
