@@ -18,8 +18,9 @@ W = 8 and 16 mm at H_tot = 0.07 m.  Every run averages over the same fixed last 
 by more than its 10 %, and the three runs of one law would then be averaged over different
 windows.
 
-Measured here (0.4 s runs, last 0.1 s averaged): m_dot 258.7, 443.6 kg/(m^2 s) at H_tot 0.07,
-0.17 m (b = 0.61) and 561.2 at W = 16 mm (a = 1.12); the longer sweeps of
+Measured here (0.3 s runs, last 0.1 s averaged): m_dot 260.2, 441.4 kg/(m^2 s) at H_tot 0.07,
+0.17 m (b = 0.60) and 561.9 at W = 16 mm (a = 1.11), with particle seeds 2 and 3 b = 0.594,
+0.596 and a = 1.114, 1.109; the longer sweeps of
 docs/paper-comparison.md ("The discharge law"): 260.1, 353.3, 521.8 at H_tot 0.07, 0.12, 0.22 m
 (b = 0.57-0.61) and 193.4, 353.3, 749.2 at W 4, 8, 16 mm and H_tot 0.12 m (a = 0.98).
 Tolerances: a = 1 +- 0.2 and b = 1/2 +- 0.2.  The model's bed is not an incompressible liquid:
@@ -47,20 +48,21 @@ MU_W = 0.3       # glass-bead-on-glass friction coefficient of the right order (
 def discharge(tmp_path_factory):
     out = tmp_path_factory.mktemp("discharge")
     # the paper's model: its flux is steady from 0.05-0.19 s (the quasi-steady detector's
-    # start); 0.4 s runs, the last 0.1 s averaged
-    base = load_case(SMALL, ["obstacle.shape=none", "geometry.height=0.05", "time.end=0.4",
+    # start); 0.3 s runs, the last 0.1 s averaged
+    base = load_case(SMALL, ["obstacle.shape=none", "geometry.height=0.05", "time.end=0.3",
                              "time.sample_window=0.1", "time.sample_from=window",
                              "observe.lines_y=[0.03]"])
     runs = {"base": {}, "tall": {"geometry.height": 0.15}, "wide": {"outlet.width": 0.016}}
-    cases = {k: apply_overrides(base, v) for k, v in runs.items()}
     # the mu(I) bed with the side-wall friction: 0.8 s runs, the last 0.6 s averaged (its flux
-    # settles by ~0.2 s; over 0.06 s windows it then swings by ~10 %, the wide silo's by ~30 %)
+    # settles by ~0.2 s; over 0.06 s windows it then swings by ~10 %, the wide silo's by ~30 %;
+    # the tall silo's still falls: over [0.2, 0.6] s b comes out 0.094-0.109 for seeds 1-3)
     granular = apply_overrides(base, {"frictional.model": "mu_i", "packing.eps_sub": 0.8,
                                       "walls.mu_w": MU_W, "time.end": 0.8,
                                       "time.sample_window": 0.6})
-    for k, v in {"base_mui": {}, "tall_mui": {"geometry.height": 0.15},
-                 "wide_mui": {"outlet.width": 0.016}}.items():
-        cases[k] = apply_overrides(granular, v)
+    # the longest runs first (the tall mu(I) silo is half of the fixture's time)
+    cases = {k: apply_overrides(granular, runs[k[:-4]])
+             for k in ("tall_mui", "wide_mui", "base_mui")}
+    cases.update({k: apply_overrides(base, v) for k, v in runs.items()})
     res = run_many([(c, out / k) for k, c in cases.items()], log=lambda s: None)
     return {k: (cases[k], r) for k, r in zip(cases, res)}
 
