@@ -21,7 +21,7 @@ named), how many of the misses name the effect among the candidates confounded w
 (the report's own warning that the attribution is uncertain), the coverage (truth within 2
 stderr of the fitted value, over the detections) and the Wilson 95 % interval of each; the
 markdown table, then one JSON object on the last line.
-12-35 min on 2 cores with the defaults, ~45 min with `--end 0.2 --sample-window 0.1`.
+12-35 min on 2 cores with the defaults, ~40 min with `--end 0.2 --sample-window 0.1`.
 """
 from __future__ import annotations
 
