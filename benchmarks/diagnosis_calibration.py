@@ -14,13 +14,16 @@ one runs directory for all (base, re-seed and probes made once).
 
     python benchmarks/diagnosis_calibration.py [--null 20] [--per-effect 10] [--end 0.1]
         [--sample-window 0.05] [--refine 2] [--max-runs 2] [--window auto|F]
-        [--candidates N1,N2] [--only EFFECT,...] [--out DIR]
+        [--candidates N1,N2] [--only EFFECT,...] [--data-run-noise] [--out DIR]
 
 Reports the false-alarm rate (null data sets given a cause), the detection rate (the effect
 named), how many of the misses name the effect among the candidates confounded with the cause
 (the report's own warning that the attribution is uncertain), the coverage (truth within 2
 stderr of the fitted value, over the detections) and the Wilson 95 % interval of each; the
-markdown table, then one JSON object on the last line.
+markdown table, then one JSON object on the last line.  `--data-run-noise`: each data set's
+vy_err also carries its run's own point noise (camera_sample's run_noise), measured against a
+twin run of the same truth with another seed (3000 + i), as a PIV mean carries its sampling
+error.
 12-35 min on 2 cores with the defaults, ~40 min with `--end 0.2 --sample-window 0.1`.
 """
 from __future__ import annotations
@@ -46,6 +49,17 @@ def wilson(k, n, z=1.96):
     return (max(0.0, c - h), min(1.0, c + h))
 
 
+def _run_noise(run_dir, twin_dir):
+    """One run's relative point noise from a run and its twin (another seed): rms((v_a - v_b)
+    / v_a) / sqrt(2) over the bins both have (fempic.study.fit.s_sim_pooled's pair form)."""
+    from fempic.study import diagnosis
+    a, b = ({(r["y"], r["x"]): r["vy"] for r in diagnosis.profile_rows(d)}
+            for d in (run_dir, twin_dir))
+    rel = [(a[k] - b[k]) / a[k] for k in a
+           if k in b and np.isfinite(a[k]) and np.isfinite(b[k]) and a[k] != 0]
+    return float(np.sqrt(np.mean(np.square(rel)) / 2)) if rel else 0.0
+
+
 def main(argv=None):
     from fempic.case import apply_overrides, load_case
     from fempic.observe.measured import MeasuredData
@@ -68,6 +82,9 @@ def main(argv=None):
     ap.add_argument("--only", default=None,
                     help="diagnose only the data sets of these effects (comma-separated, "
                     "'none' for the null sets); each keeps its seeds")
+    ap.add_argument("--data-run-noise", action="store_true",
+                    help="each data set's vy_err also carries its run's own point noise, "
+                    "measured against a twin run of the same truth with another seed")
     ap.add_argument("--out", type=Path, default=Path("results/diagnosis_calibration"))
     args = ap.parse_args(argv)
     try:
@@ -89,20 +106,28 @@ def main(argv=None):
     jobs = [(diagnosis.apply_effects(apply_overrides(case, {"particles.seed": 1000 + i}),
                                      split_effects(sets[i][2])[0]), args.out / "truth" / f"{i:03d}")
             for i in keep]
+    if args.data_run_noise:         # each truth's twin: the same effect, another seed
+        jobs += [(apply_overrides(c, {"particles.seed": 3000 + i}),
+                  args.out / "truth" / f"{i:03d}.twin") for i, (c, _) in zip(keep, jobs)]
     truths = runner.run_many(jobs, log=print, reuse=True)  # an earlier call's runs are kept
+    twins = truths[len(keep):]
     rows = []
-    for i, r in zip(keep, truths):
+    for k, (i, r) in enumerate(zip(keep, truths)):
         name, q, eff = sets[i]
+        run_noise = (_run_noise(Path(r["run_dir"]), Path(twins[k]["run_dir"]))
+                     if args.data_run_noise else 0.0)
         cols, meta = diagnosis.camera_sample(
             diagnosis.profile_rows(Path(r["run_dir"])), r["m_dot"], 0.02,
             np.random.default_rng(5000 + i), camera=split_effects(eff)[1],
-            mass_flux_err=r["m_dot_err"], averaging_time=r["averaging_time"])
+            mass_flux_err=r["m_dot_err"], averaging_time=r["averaging_time"],
+            run_noise=run_noise)
         rep = diagnosis.diagnose(case, MeasuredData(meta=meta, columns=cols),
                                  args.out / "diag" / f"{i:03d}", refine=args.refine,
                                  max_runs=args.max_runs, names=names, window=window,
                                  runs_dir=args.out / "runs", log=lambda s: None)
         f = rep["fitted"].get(rep["cause"], {})
-        row = dict(i=i, effect=name, truth=q, cause=rep["cause"], value=f.get("value"),
+        row = dict(i=i, effect=name, truth=q, run_noise=run_noise, cause=rep["cause"],
+                   value=f.get("value"),
                    stderr=f.get("stderr"), confounded_with=rep["confounded_with"],
                    held_out_before=rep["gain"].get("held_out_delta_before"),
                    held_out_after=rep["gain"].get("held_out_delta_after"),
@@ -152,6 +177,7 @@ def main(argv=None):
     print(json.dumps({"benchmark": "diagnosis_calibration", "case": "cylinder_small",
                       "tiny": tiny, "refine": args.refine, "max_runs": args.max_runs,
                       "window": window, "candidates": names, "only": args.only,
+                      "data_run_noise": args.data_run_noise,
                       "wall_s": time.time() - t0, "rates": out, "rows": rows}))
 
 

@@ -57,6 +57,10 @@ def test_camera_sample_noise_has_the_requested_size():
     _, meta = diagnosis.camera_sample(rows, 261.0, 0.05, np.random.default_rng(3),
                                       mass_flux_err=20.0)
     assert meta["mass_flux_err"] == pytest.approx(math.hypot(0.05 * 261.0, 20.0), rel=1e-12)
+    # the run's own point noise adds to vy_err the same way, and leaves the values alone
+    cols2, _ = diagnosis.camera_sample(rows, 261.0, 0.05, np.random.default_rng(3),
+                                       run_noise=0.12)
+    assert np.allclose(cols2["vy_err"], 0.13 * 0.15) and np.array_equal(cols2["vy"], cols["vy"])
 
 
 def test_effects_map_to_case_keys_and_unknown_ones_are_refused():

@@ -214,7 +214,7 @@ def camera_view(x_sim, v_sim, x, scale=1.0, offset=0.0, window=0.0, n_sub=41):
 
 
 def camera_sample(rows, mass_flux, noise, rng, camera=None, mass_flux_err=0.0,
-                  averaging_time=None):
+                  averaging_time=None, run_noise=0.0):
     """Measured-data columns and metadata from profile rows, seen through the camera effects
     `camera` ({piv_scale, piv_offset, piv_window}: eq. M1) and with relative Gaussian noise.
 
@@ -229,7 +229,11 @@ def camera_sample(rows, mass_flux, noise, rng, camera=None, mass_flux_err=0.0,
     whose m_dot pins a level the flow does not have.
 
     `averaging_time` (s), the length of the run's sample window, goes into the metadata
-    (`averaging_time`): what the data's averages are over.
+    (`averaging_time`): what the data's averages are over.  `run_noise` is the run's own
+    relative point noise (the realisation's: another seed's run differs by sqrt(2) of it), which
+    a time average over a finite window carries as a PIV mean does its sampling error; it adds
+    to vy_err in quadrature, vy_err = |vy| sqrt(noise^2 + run_noise^2), and not to vy (the
+    run's profiles already hold it).
     """
     camera = dict(camera or {})
     if camera:
@@ -252,7 +256,8 @@ def camera_sample(rows, mass_flux, noise, rng, camera=None, mass_flux_err=0.0,
     vy_n = vy * (1.0 + noise * rng.standard_normal(vy.size))
     vx_n = vx + noise * np.abs(vy) * rng.standard_normal(vx.size)
     m = mass_flux * (1.0 + noise * rng.standard_normal())
-    cols = {"y": y, "x": x, "vy": vy_n, "vy_err": noise * np.abs(vy), "vx": vx_n}
+    cols = {"y": y, "x": x, "vy": vy_n, "vy_err": math.hypot(noise, run_noise) * np.abs(vy),
+            "vx": vx_n}
     m_err = math.hypot(noise * abs(mass_flux), float(mass_flux_err or 0.0))
     meta = {"mass_flux": float(m), "mass_flux_err": float(m_err),
             "source": "fempic synthesize"}
