@@ -579,6 +579,12 @@ def test_diagnose_command_writes_the_interface_files(hidden, tmp_path):
                  "--resolution-check", "1", "--out", str(tmp_path / "bad")]) == 2
     assert main(["diagnose", "demos/cases/cylinder_small.toml", *sets, "--measured", str(csv),
                  "--max-window", "0", "--out", str(tmp_path / "bad")]) == 2
+    # data whose averaging time is no time are refused before any run, naming the key
+    bad = tmp_path / "bad_time.csv"
+    MeasuredData(meta={**data["piv_scale=0.85"].meta, "averaging_time": -1.0},
+                 columns=data["piv_scale=0.85"].columns).write(bad)
+    assert main(["diagnose", "demos/cases/cylinder_small.toml", *sets, "--measured", str(bad),
+                 "--out", str(tmp_path / "bad")]) == 2
 
 
 def test_a_candidate_whose_runs_fail_is_dropped_and_reported(hidden, tmp_path):

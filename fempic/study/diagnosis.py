@@ -264,6 +264,10 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
                         "on the case's time.sample_window)")
     if not isinstance(max_window, int) or max_window < 1:
         raise CaseError(f"--max-window {max_window!r}: must be a whole number >= 1")
+    t_data = measured.averaging_time
+    if t_data is not None and not (math.isfinite(t_data) and t_data > 0):
+        raise CaseError(f"measured data: averaging_time = {t_data!r}: must be a time > 0 "
+                        "(s), the time the data were averaged over")
     batch_run = run                         # None: the first batch in worker processes
     run = run or runs.runner(reuse=True)
     if MPI.COMM_WORLD.rank != 0:
@@ -341,7 +345,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     # the model is averaged over no more time than the data were (their averaging_time, when
     # they give it): a flow still settling over the data's stretch is compared with the same
     # stretch, and its noise averaged by seed ensembles instead
-    t_data, longest = measured.averaging_time, max_window
+    longest = max_window
     if window == "auto" and t_data is not None:
         longest = max(1, min(max_window, int(math.floor(t_data / case.time.sample_window
                                                         + 1e-9))))
