@@ -345,13 +345,13 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     # the model is averaged over no more time than the data were (their averaging_time, when
     # they give it): a flow still settling over the data's stretch is compared with the same
     # stretch, and its noise averaged by seed ensembles instead
+    asked = members_for(s_case, s_data, max_window)     # what the noise alone asks for
     longest = max_window
     if window == "auto" and t_data is not None:
         longest = max(1, min(max_window, int(math.floor(t_data / case.time.sample_window
                                                         + 1e-9))))
-    w = members_for(s_case, s_data, longest) if window == "auto" else window
-    if window == "auto" and t_data is not None and longest < max_window and \
-            members_for(s_case, s_data, max_window) > longest:
+    w = min(asked, longest) if window == "auto" else window
+    if window == "auto" and asked > longest:
         log(f"diagnose: the data were averaged over {t_data:g} s: the sample window is at "
             f"most {longest}x the case's ({case.time.sample_window:g} s)")
     tried = None
@@ -617,8 +617,8 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         noise=dict(s_sim=s_sim, s_sim_m_dot=s_sim_m, s_level=s_level, discretisation=disc,
                    s_sim_one_run=s_single, s_sim_ensemble_pair=s_pair, data_error=s_data,
                    members=members, window_factor=w, sample_window=case.time.sample_window,
-                   data_averaging_time=t_data, window_longest=longest if window == "auto"
-                   else w,
+                   data_averaging_time=t_data, window_asked=asked,
+                   window_longest=longest if window == "auto" else w,
                    s_sim_case_window=s_case, window_tried=tried, windows=windows,
                    point_noise=dict(median=float(np.median(s_point[pts.fit])),
                                     max=float(np.max(s_point[pts.fit])),
@@ -954,8 +954,7 @@ def _noise_md(noise):
         each += f" (one run: {s1:.3g})"
     tried, after = noise.get("window_tried"), ""
     t_data, longest = noise.get("data_averaging_time"), noise.get("window_longest")
-    if t_data is not None and longest is not None and s0 is not None and sd and \
-            s0 > sd and math.ceil((s0 / sd) ** 2 - 1e-9) > longest:
+    if t_data is not None and longest is not None and noise.get("window_asked", 1) > longest:
         after += (f" The data were averaged over {t_data:.3g} s, so no run is averaged over "
                   f"more than {longest}x the case's window ({T:.3g} s): a flow still settling "
                   "is compared over the data's own stretch.")
