@@ -193,6 +193,45 @@ def test_the_chance_in_chi2_from_the_models_own_noise():
     assert est == pytest.approx(exact, rel=0.05)
 
 
+def test_the_stderr_covers_data_that_carry_the_flows_own_fluctuations():
+    """fit.stderr_of against Monte Carlo, on a response linear in u (truth u = 0.3) fitted as
+    the diagnosis fits a cause: the piecewise-linear model through runs at u = 0, 0.25, 0.5,
+    Birge-scaled, its seed part from two pairs (the base and its re-seed, two runs at the
+    fitted value).  Every run, and the data (one realisation averaged over the same time:
+    F = 1), carries 1 % independent point noise and a fluctuation along the response itself,
+    sd 0.05 in u: the noise that no diagonal error holds.  The data add 2 % camera noise.
+    Over 1000 draws the truth must lie within 2 stderr at least 0.85 + 3 x 0.011 = 0.883 of
+    the time: issue 17's coverage goal beyond the binomial sd of 1000 draws.  Without the
+    data's own part (F = 0) the same fits cover 0.85: short of it."""
+    from fempic.study.effects import EFFECTS
+    e = EFFECTS["side_wall_friction"]           # linear in u: u is the value
+    assert not e.log
+    rng = np.random.default_rng(7)
+    xs = np.linspace(-1.0, 1.0, 10)
+    v0 = np.tile(-0.2 * (1 - 0.3 * xs ** 2), 2)
+    J = np.tile(0.05 * (1 - 0.3 * xs ** 2) * (1 + 0.5 * xs), 2)     # dv/du
+
+    def run(u):
+        return fit.Model(v0 + (u + 0.05 * rng.standard_normal()) * J
+                         + 0.01 * np.abs(v0) * rng.standard_normal(v0.size), 100.0)
+
+    covered = {0.0: 0, 1.0: 0}
+    n = 1000
+    for _ in range(n):
+        pts = fit.Points(_points(run(0.3).v + 0.004 * rng.standard_normal(v0.size), 0.004))
+        base, reseed = run(0.0), run(0.0)
+        metric = fit.Metric(pts, fit.s_sim_pooled([[base, reseed]], pts), 0.0, 0.0)
+        evals = [(0.0, base), (0.25, run(0.25)), (0.5, run(0.5))]
+        u, c2 = fit.model_minimum(evals, metric, 0.0, 1.0)
+        birge = max(1.0, c2 / (int(pts.fit.sum()) + int(pts.m_fit) - 1))
+        devs = [(metric.vec(b) - metric.vec(a)) / math.sqrt(2)
+                for a, b in ((base, reseed), (run(u), run(u)))]
+        for F in covered:
+            covered[F] += abs(u - 0.3) <= 2 * fit.stderr_of(e, u, evals, metric, birge, devs, F)
+    assert covered[1.0] / n >= 0.883, covered
+    assert covered[0.0] < covered[1.0], covered
+
+
 def test_chi2_counts_the_flux_level_as_one_correlated_mode():
     """chi^2 = r' C^-1 r with C = D + g g' (Sherman-Morrison), against the dense inverse; and
     what the level mode is for: a model 1 % off everywhere, m_dot included, is about 1 sigma off

@@ -58,7 +58,9 @@ The diagnosis, step by step (``diagnose``):
    (`fit.chi2_noise_var`), are ``confounded_with`` it.
 6. stderr of the fitted value (`fit.stderr_of`): from the local slope of the profile in q, and the
    shift one run's own noise would cause, at the base and at the cause's fitted value (its
-   best run re-seeded).
+   best run re-seeded); with the data's averaging time known, also the shift the data's own
+   sampling noise would cause (the same fluctuations, averaged over their time: ``noise.
+   data_noise``, K t_run / t_data in units of the model evaluation's).
 7. The gain: Delta (eq. 13) of the base and of the cause's fitted model against all measured
    points, and against the held-out points only (held_out_delta_*), in diagnosis.json;
    diagnosis.md says it in words; diagnosis.png shows the profiles, candidates.png the scores.
@@ -419,6 +421,11 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         s_sim = s_single / math.sqrt(members)
     s_point = s_sim_pooled(groups, pts, shape) / math.sqrt(members) * shape
     windows = _windows([dd for c, d in jobs[:2] for _, dd in runs.member_jobs(c, d, members)])
+    # the data are one more realisation of the flow's fluctuations, averaged over their own
+    # time instead of `members` runs of windows["mean"] each: their noise along a response,
+    # in units of the model evaluation's (fit.stderr_of's F); unknown, and left out, when the
+    # data do not give their averaging time
+    data_noise = members * windows["mean"] / t_data if t_data is not None else 0.0
     s_sim_m = abs(base.m_dot - reseed.m_dot) / math.sqrt(2) / (pts.m_dot or 1.0)
     m_err = sums[0].get("m_dot_err")
     s_level = (m_err / base.m_dot if m_err is not None and np.isfinite(m_err) and base.m_dot > 0
@@ -588,7 +595,8 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     cand_out = []
     for rank, n in enumerate(ranked, 1):
         r, e = results[n], EFFECTS[n]
-        se = stderr_of(e, r["u"], r["evals"], metric, birge, devs if n == cause else [seed_dev])
+        se = stderr_of(e, r["u"], r["evals"], metric, birge, devs if n == cause else [seed_dev],
+                       data_noise)
         r["stderr"] = se
         cand_out.append(dict(
             name=n, kind=e.kind, key=e.key, fitted={n: dict(value=r["value"], stderr=se)},
@@ -617,7 +625,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         noise=dict(s_sim=s_sim, s_sim_m_dot=s_sim_m, s_level=s_level, discretisation=disc,
                    s_sim_one_run=s_single, s_sim_ensemble_pair=s_pair, data_error=s_data,
                    members=members, window_factor=w, sample_window=case.time.sample_window,
-                   data_averaging_time=t_data, window_asked=asked,
+                   data_averaging_time=t_data, window_asked=asked, data_noise=data_noise,
                    window_longest=longest if window == "auto" else w,
                    s_sim_case_window=s_case, window_tried=tried, windows=windows,
                    point_noise=dict(median=float(np.median(s_point[pts.fit])),
@@ -798,7 +806,8 @@ def _windows(dirs):
         t0, t1 = s["sampling_window"]
         spans.append(t1 - t0)
         steady += bool((s.get("quasi_steady") or {}).get("reached"))
-    return dict(runs=len(spans), quasi_steady=steady, shortest=min(spans), longest=max(spans))
+    return dict(runs=len(spans), quasi_steady=steady, shortest=min(spans), longest=max(spans),
+                mean=float(np.mean(spans)))
 
 
 def _profiles(run_dir, members):
@@ -970,6 +979,11 @@ def _noise_md(noise):
         after += (f" {win['runs'] - win['quasi_steady']} of the {win['runs']} runs of the base "
                   "and its re-seed never reached a quasi-steady flux: their averages hold "
                   "the transient, and a longer time.end is the remedy.")
+    F = noise.get("data_noise")
+    if F:
+        after += (f" The data, averaged over {t_data:.3g} s, carry the flow's own fluctuations "
+                  f"too: {F:.3g}x a model evaluation's noise along each response, counted in "
+                  "the stderr.")
     if sd is None:
         return (f"Each model evaluation is {each}, s_sim {s:.3g}; the data give no vy_err, so "
                 "the simulation's noise is not compared with theirs." + after)

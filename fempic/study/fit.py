@@ -388,7 +388,7 @@ def model_minimum(evals, metric, lo, hi):
     return minimise_1d(lambda u: metric.chi2(interp_model(evals, u)), lo, hi)
 
 
-def stderr_of(effect, u_best, evals, metric, birge, seed_dev):
+def stderr_of(effect, u_best, evals, metric, birge, seed_dev, data_noise=0.0):
     """sigma of the fitted value, from the local slope J = dv/du of the runs bracketing u_best
     (least squares in u in the metric C^-1):
 
@@ -397,7 +397,15 @@ def stderr_of(effect, u_best, evals, metric, birge, seed_dev):
                     own noise, delta = (reseed - run) / sqrt 2, would cause; the largest of the
                     pairs in seed_dev: the base's, and the cause's at its fitted value)
 
-    and sigma_u^2 = sigma_d^2 + sigma_s^2, in the value's units (times q for log-scaled)."""
+    and sigma_u^2 = sigma_d^2 + (1 + F) sigma_s^2, in the value's units (times q for
+    log-scaled).  F = `data_noise` is the data's own sampling noise along J in units of the
+    seed part's variance: data that are one realisation of the same fluctuating flow, averaged
+    over t_data, against a model evaluation that is the mean of K runs each averaged over
+    t_run, have F = K t_run / t_data (a stationary noise's variance falls as 1 / time).  That
+    noise is correlated from point to point (a flux level, a plug that moves as a whole), so
+    the points' diagonal errors do not hold it: under the Birge scaling a larger diagonal
+    leaves sigma_d as it is.  delta's independent part is counted in sigma_d too, so both
+    parts err on the large side."""
     if len(evals) < 2:
         return float("nan")
     j = bracket(evals, u_best)
@@ -407,7 +415,7 @@ def stderr_of(effect, u_best, evals, metric, birge, seed_dev):
     proj = max(abs(metric.dot(J, dev)) for dev in seed_dev)
     if info <= 0:
         return float("inf")
-    s_u = math.sqrt(birge / info + (proj / info) ** 2)
+    s_u = math.sqrt(birge / info + (1.0 + data_noise) * (proj / info) ** 2)
     return effect.from_u(u_best) * s_u if effect.log else s_u
 
 
