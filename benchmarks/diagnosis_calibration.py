@@ -49,22 +49,11 @@ def wilson(k, n, z=1.96):
     return (max(0.0, c - h), min(1.0, c + h))
 
 
-def _run_noise(run_dir, twin_dir):
-    """One run's relative point noise from a run and its twin (another seed): rms((v_a - v_b)
-    / v_a) / sqrt(2) over the bins both have (fempic.study.fit.s_sim_pooled's pair form)."""
-    from fempic.study import diagnosis
-    a, b = ({(r["y"], r["x"]): r["vy"] for r in diagnosis.profile_rows(d)}
-            for d in (run_dir, twin_dir))
-    rel = [(a[k] - b[k]) / a[k] for k in a
-           if k in b and np.isfinite(a[k]) and np.isfinite(b[k]) and a[k] != 0]
-    return float(np.sqrt(np.mean(np.square(rel)) / 2)) if rel else 0.0
-
-
 def main(argv=None):
     from fempic.case import apply_overrides, load_case
     from fempic.observe.measured import MeasuredData
     from fempic.study import diagnosis, runner
-    from fempic.study.effects import split_effects
+    from fempic.study.effects import pair_run_noise, split_effects
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--null", type=int, default=20, help="data sets with no effect")
     ap.add_argument("--per-effect", type=int, default=10, help="data sets per effect")
@@ -114,7 +103,8 @@ def main(argv=None):
     rows = []
     for k, (i, r) in enumerate(zip(keep, truths)):
         name, q, eff = sets[i]
-        run_noise = (_run_noise(Path(r["run_dir"]), Path(twins[k]["run_dir"]))
+        run_noise = (pair_run_noise(diagnosis.profile_rows(Path(r["run_dir"])),
+                                    diagnosis.profile_rows(Path(twins[k]["run_dir"])))
                      if args.data_run_noise else 0.0)
         cols, meta = diagnosis.camera_sample(
             diagnosis.profile_rows(Path(r["run_dir"])), r["m_dot"], 0.02,

@@ -5,7 +5,7 @@
     fempic mesh [CASE.toml] [--set K=V ...] -o FILE.msh
     fempic run CASE.toml [--set K=V ...] [--mesh FILE.msh] [--out DIR]
     fempic synthesize CASE.toml [--effect NAME=VALUE ...] [--set K=V ...] [--noise REL]
-                      [--seed N] -o DATA.csv
+                      [--seed N] [--twin] -o DATA.csv
     fempic compare CASE.toml --measured DATA.csv [--set K=V ...] [--out DIR]
     fempic diagnose CASE.toml --measured DATA.csv [--set K=V ...] [--candidates N1,N2,...]
                     [--hold-out Y1,Y2] [--refine N] [--max-runs N] [--max-causes N]
@@ -206,6 +206,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=0.0, metavar="REL",
                    help="relative noise of the sampled velocities (default 0)")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="noise seed (default 0)")
+    p.add_argument("--twin", action="store_true",
+                   help="run the case once more with particles.seed + 1 and add the pair's "
+                   "relative point noise to vy_err: the run's own sampling error, as a PIV "
+                   "mean carries it")
     p.add_argument("-o", "--output", type=Path, required=True, metavar="DATA.csv",
                    help="the measured-data file to write")
 

@@ -89,11 +89,11 @@ def test_other_commands_dispatch_with_parsed_arguments(fake_module, tmp_path):
     calls = fake_module("fempic.study.diagnosis", synthesize_cmd=0, compare_cmd=None, diagnose_cmd=3)
     data = tmp_path / "d.csv"
     assert main(["synthesize", str(SMALL), "--effect", "eps_cp=0.62", "--effect",
-                 "side_wall_friction=0.3", "--noise", "0.02", "--seed", "5", "-o",
+                 "side_wall_friction=0.3", "--noise", "0.02", "--seed", "5", "--twin", "-o",
                  str(data)]) == 0
     (args,) = calls["synthesize_cmd"]
     assert args.effects == {"eps_cp": 0.62, "side_wall_friction": 0.3}
-    assert (args.noise, args.seed, args.output) == (0.02, 5, data)
+    assert (args.noise, args.seed, args.output, args.twin) == (0.02, 5, data, True)
     assert args.case == load_case(SMALL) and args.case_path == str(SMALL)
     data.write_text("# mass_flux = 300\ny,x,vy\n0.05,0.001,-0.2\n")  # read before dispatch
     assert main(["compare", str(SMALL), "--measured", str(data), "--out", str(tmp_path)]) == 0

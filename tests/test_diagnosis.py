@@ -63,6 +63,26 @@ def test_camera_sample_noise_has_the_requested_size():
     assert np.allclose(cols2["vy_err"], 0.13 * 0.15) and np.array_equal(cols2["vy"], cols["vy"])
 
 
+def test_a_runs_own_noise_from_its_twin():
+    """effects.pair_run_noise on two realisations of one profile, each with independent
+    relative noise s = 3 % per bin: it returns s (the difference of two has sqrt(2) s).  Over
+    2000 bins an rms has a relative sd of 1 / sqrt(2 x 2000) = 1.6 %: 5 %.  A bin either run
+    left empty (NaN), or only one has, is left out."""
+    from fempic.study.effects import pair_run_noise
+    rng = np.random.default_rng(4)
+    xs = np.linspace(-0.019, 0.019, 1000)
+    v = -0.2 * (1.0 - 0.5 * (xs / 0.02) ** 2)
+    a, b = (_rows(lambda x, y: np.interp(x, xs, v * (1.0 + 0.03 * rng.standard_normal(v.size))),
+                  xs=xs) for _ in range(2))
+    assert pair_run_noise(a, b) == pytest.approx(0.03, rel=0.05)
+    holes = [dict(r, vy=np.nan) if i % 7 == 0 else r for i, r in enumerate(b)]
+    kept = [i for i in range(len(a)) if i % 7]
+    want = np.sqrt(np.mean([((a[i]["vy"] - b[i]["vy"]) / a[i]["vy"]) ** 2 for i in kept]) / 2)
+    assert pair_run_noise(a, holes + [dict(y=0.3, x=0.0, vy=-1.0, vx=0.0)]) == \
+        pytest.approx(want, rel=1e-12)
+    assert pair_run_noise(a, []) == 0.0
+
+
 def test_effects_map_to_case_keys_and_unknown_ones_are_refused():
     case = load_case("demos/cases/cylinder_small.toml")
     c2 = diagnosis.apply_effects(case, {"eps_cp": 0.62, "p_s": 8.0})

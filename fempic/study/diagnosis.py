@@ -81,7 +81,7 @@ from fempic.observe import observables as obs
 from fempic.case import CaseError, apply_overrides, check_study_keys
 from fempic.errors import RunFailed
 from fempic.study.effects import (EFFECTS, apply_effects, camera_sample, case_value,
-                                  split_effects)
+                                  pair_run_noise, split_effects)
 from fempic.study.fit import (Metric, Model, Points, bracket, data_error, delta_detail,
                               delta_of, interp_model, linear_fit, members_for, minimise_1d,
                               model_minimum, nearest_line, noise_shape, profile_rows,
@@ -121,18 +121,28 @@ def _run(case, out=None):
 
 
 def synthesize_cmd(args):
-    """`fempic synthesize`: a run with effects, sampled like the camera, noise added."""
+    """`fempic synthesize`: a run with effects, sampled like the camera, noise added.  With
+    `--twin` the case is run once more with particles.seed + 1, and the pair's relative point
+    noise (`pair_run_noise`: the realisation's own, which a time mean carries as a PIV mean
+    carries its sampling error) goes into vy_err with the camera's noise."""
     _, camera = split_effects(args.effects)
     case = apply_effects(args.case, args.effects)
     import tempfile
     with tempfile.TemporaryDirectory() as tmp:
-        summary = _run(case, Path(tmp))
+        summary = _run(case, Path(tmp) / "run")
+        run_noise = 0.0
+        if getattr(args, "twin", False):
+            _run(apply_overrides(case, {"particles.seed": case.particles.seed + 1}),
+                 Path(tmp) / "twin")
+            if MPI.COMM_WORLD.rank == 0:
+                run_noise = pair_run_noise(profile_rows(Path(tmp) / "run"),
+                                           profile_rows(Path(tmp) / "twin"))
         if MPI.COMM_WORLD.rank == 0:
             t0, t1 = summary["sampling_window"]
-            cols, meta = camera_sample(profile_rows(Path(tmp)), summary["mass_flux"], args.noise,
-                                       np.random.default_rng(args.seed), camera=camera,
-                                       mass_flux_err=summary["mass_flux_err"],
-                                       averaging_time=t1 - t0)
+            cols, meta = camera_sample(profile_rows(Path(tmp) / "run"), summary["mass_flux"],
+                                       args.noise, np.random.default_rng(args.seed),
+                                       camera=camera, mass_flux_err=summary["mass_flux_err"],
+                                       averaging_time=t1 - t0, run_noise=run_noise)
             meta["effects"] = ",".join(f"{k}={v}" for k, v in args.effects.items()) or "none"
             write_measured(args.output, cols, meta)
     return 0

@@ -45,7 +45,7 @@ import numpy as np
 from fempic.case import Case, CaseError, apply_overrides, get_value
 
 __all__ = ["Effect", "EFFECTS", "KINDS", "apply_effects", "camera_view", "split_effects",
-           "camera_sample", "case_value"]
+           "camera_sample", "case_value", "pair_run_noise"]
 
 KINDS = ("parameter", "physics", "measurement")
 
@@ -213,6 +213,18 @@ def camera_view(x_sim, v_sim, x, scale=1.0, offset=0.0, window=0.0, n_sub=41):
     return scale * mean
 
 
+def pair_run_noise(rows_a, rows_b):
+    """One run's relative point noise from two runs of one case with different seeds (profile
+    rows, fempic.observe.observables): rms((vy_a - vy_b) / vy_a) / sqrt(2) over the bins both
+    have a value at (the difference of two independent realisations has sqrt(2) of one's
+    noise); 0 when they share none."""
+    a = {(r["y"], r["x"]): r["vy"] for r in rows_a}
+    b = {(r["y"], r["x"]): r["vy"] for r in rows_b}
+    rel = [(a[k] - b[k]) / a[k] for k in a
+           if k in b and np.isfinite(a[k]) and np.isfinite(b[k]) and a[k] != 0]
+    return float(np.sqrt(np.mean(np.square(rel)) / 2)) if rel else 0.0
+
+
 def camera_sample(rows, mass_flux, noise, rng, camera=None, mass_flux_err=0.0,
                   averaging_time=None, run_noise=0.0):
     """Measured-data columns and metadata from profile rows, seen through the camera effects
@@ -263,4 +275,6 @@ def camera_sample(rows, mass_flux, noise, rng, camera=None, mass_flux_err=0.0,
             "source": "fempic synthesize"}
     if averaging_time is not None:
         meta["averaging_time"] = float(averaging_time)
+    if run_noise:
+        meta["run_noise"] = float(run_noise)
     return cols, meta
