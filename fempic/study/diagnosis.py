@@ -992,8 +992,8 @@ def _noise_md(noise):
     F = noise.get("data_noise")
     if F:
         after += (f" The data, averaged over {t_data:.3g} s, carry the flow's own fluctuations "
-                  f"too: {F:.3g}x a model evaluation's noise along each response, counted in "
-                  "the stderr.")
+                  f"too: along each response their noise has {F:.3g}x the variance of a model "
+                  "evaluation's, and the stderr counts it.")
     if sd is None:
         return (f"Each model evaluation is {each}, s_sim {s:.3g}; the data give no vy_err, so "
                 "the simulation's noise is not compared with theirs." + after)
