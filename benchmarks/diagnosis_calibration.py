@@ -103,11 +103,11 @@ def main(argv=None):
     rows = []
     for k, (i, r) in enumerate(zip(keep, truths)):
         name, q, eff = sets[i]
-        run_noise = (pair_run_noise(diagnosis.profile_rows(Path(r["run_dir"])),
-                                    diagnosis.profile_rows(Path(twins[k]["run_dir"])))
+        rows_i = diagnosis.profile_rows(Path(r["run_dir"]))
+        run_noise = (pair_run_noise(rows_i, diagnosis.profile_rows(Path(twins[k]["run_dir"])))
                      if args.data_run_noise else 0.0)
         cols, meta = diagnosis.camera_sample(
-            diagnosis.profile_rows(Path(r["run_dir"])), r["m_dot"], 0.02,
+            rows_i, r["m_dot"], 0.02,
             np.random.default_rng(5000 + i), camera=split_effects(eff)[1],
             mass_flux_err=r["m_dot_err"], averaging_time=r["averaging_time"],
             run_noise=run_noise)

@@ -131,18 +131,17 @@ def synthesize_cmd(args):
     import tempfile
     with tempfile.TemporaryDirectory() as tmp:
         summary = _run(case, Path(tmp) / "run")
-        run_noise = 0.0
-        if getattr(args, "twin", False):
+        if args.twin:
             _run(apply_overrides(case, {"particles.seed": case.particles.seed + 1}),
                  Path(tmp) / "twin")
-            if MPI.COMM_WORLD.rank == 0:
-                run_noise = pair_run_noise(profile_rows(Path(tmp) / "run"),
-                                           profile_rows(Path(tmp) / "twin"))
         if MPI.COMM_WORLD.rank == 0:
+            rows = profile_rows(Path(tmp) / "run")
+            run_noise = (pair_run_noise(rows, profile_rows(Path(tmp) / "twin")) if args.twin
+                         else 0.0)
             t0, t1 = summary["sampling_window"]
-            cols, meta = camera_sample(profile_rows(Path(tmp) / "run"), summary["mass_flux"],
-                                       args.noise, np.random.default_rng(args.seed),
-                                       camera=camera, mass_flux_err=summary["mass_flux_err"],
+            cols, meta = camera_sample(rows, summary["mass_flux"], args.noise,
+                                       np.random.default_rng(args.seed), camera=camera,
+                                       mass_flux_err=summary["mass_flux_err"],
                                        averaging_time=t1 - t0, run_noise=run_noise)
             meta["effects"] = ",".join(f"{k}={v}" for k, v in args.effects.items()) or "none"
             write_measured(args.output, cols, meta)
