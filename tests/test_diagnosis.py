@@ -263,7 +263,8 @@ def test_chi2_counts_the_flux_level_as_one_correlated_mode():
     for s_level in (0.0, 0.02):
         metric = fit.Metric(pts, 0.005, 0.0, s_level)
         r = metric.vec(off)
-        C = np.diag(metric.d) + np.outer(metric.g, metric.g)
+        g = 1.01 * metric.g             # the model's own level: its m_dot 101 against 100
+        C = np.diag(metric.d) + np.outer(g, g)
         assert metric.chi2(off) == pytest.approx(r @ np.linalg.solve(C, r), rel=1e-10)
     free = fit.Metric(pts, 0.0, 0.0, 0.0).chi2(off)
     by_hand = np.sum((0.01 * v[pts.fit] / 0.002) ** 2) + (1.0 / 1.0) ** 2
@@ -272,6 +273,32 @@ def test_chi2_counts_the_flux_level_as_one_correlated_mode():
     # / 0.02 has chi^2 = 0.25 * g'C^-1 g = 0.25 * G / (1 + G), G = g'D^-1 g, which is < 0.25
     lev = fit.Metric(pts, 0.0, 0.0, 0.02).chi2(off)
     assert lev < 0.25 and lev < free / 30
+
+
+def test_a_bed_that_stops_is_not_a_fluctuation_of_the_flux_level():
+    """The level mode is the model's own noise, relative to the model's own level (Metric's
+    lambda = m_dot(model) / m_dot(data)).  A jammed bed, every velocity and m_dot at 4 % of
+    the data's, with the base's level known to s_level = 10 % (a swinging flux), against
+    data with 1 % errors: with the data's level noise (lambda = 1) it would be a -9.6 sigma
+    fluctuation of the level, chi^2 = 0.96^2 / s_level^2 G / (1 + G) < 92 (G = g'D^-1 g), and
+    would beat a model that keeps the flow and misses the profile's shape by 10 % (chi^2 100
+    at each of 10 points).  Its own level noise, 0.4 %, absorbs only its share: chi^2 is the
+    dense solve with C = D + lambda^2 g g' (1e-10), and more than ten times the shape miss's."""
+    v = -0.2 * np.linspace(0.8, 1.2, 20)
+    pts = fit.Points(_points(v, 0.002, m_dot=100.0, m_err=1.0))
+    metric = fit.Metric(pts, 0.0, 0.0, 0.1)
+    jam = fit.Model(0.04 * v, 4.0)
+    assert metric.level(jam) == pytest.approx(0.04, rel=1e-12)
+    r = metric.vec(jam)
+    g = 0.04 * metric.g
+    assert metric.chi2(jam) == pytest.approx(r @ np.linalg.solve(np.diag(metric.d)
+                                                                 + np.outer(g, g), r), rel=1e-10)
+    as_the_data_level = metric.dot(r, r)
+    assert as_the_data_level < 0.96 ** 2 / 0.1 ** 2
+    shape = v.copy()
+    shape[pts.fit] *= 1.0 + 0.1 * np.where(np.arange(pts.fit.sum()) % 2, 1.0, -1.0)
+    miss = metric.chi2(fit.Model(shape, 100.0))
+    assert as_the_data_level < miss < metric.chi2(jam) / 10
 
 
 def test_the_point_noise_follows_each_bins_own_spread(tmp_path):
@@ -339,7 +366,8 @@ def test_free_directions_are_fitted_in_closed_form():
     assert both.chi2(model) == pytest.approx(0.0, abs=1e-9 * metric.chi2(model))
     assert both.shift(model) == pytest.approx([-1.5, 0.7], rel=1e-9)
     one = metric.with_free([j1])
-    C = np.diag(metric.d) + np.outer(metric.g, metric.g)
+    g = metric.level(model) * metric.g          # the model's own level (its m_dot)
+    C = np.diag(metric.d) + np.outer(g, g)
     Ci = np.linalg.inv(C)
     b = (j1 @ Ci @ r) / (j1 @ Ci @ j1)
     res = r - b * j1
