@@ -148,9 +148,11 @@ def _points(v_meas, err, ys=(0.045, 0.05), m_dot=100.0, m_err=1.0):
                                  "vy_err": np.full(2 * n, err)})
 
 
-def test_linear_fit_recovers_the_step_of_a_linear_response():
-    """Data exactly on the line m0 + a (m1 - m0): the closed-form least squares gives a to
-    round-off, and chi^2 there is 0.  The second line is held out, m_dot is in the fit."""
+def test_the_line_through_two_runs_recovers_the_step_of_a_linear_response():
+    """Data exactly on the line m0 + a (m1 - m0): the minimum of chi^2 along the line through
+    the two runs (the screening's fit, step 3) is at a, to the minimiser's tolerance (1e-6 of
+    the searched range, here 3), and chi^2 there is 0.  The second line is held out, m_dot is
+    in the fit, so the level mode's lambda varies along the line (1 at a)."""
     v0 = -0.2 * np.ones(20)
     d = -0.05 * np.linspace(0.5, 1.5, 20)
     m0, m1 = fit.Model(v0, 100.0), fit.Model(v0 + d, 90.0)
@@ -159,10 +161,9 @@ def test_linear_fit_recovers_the_step_of_a_linear_response():
     assert pts.held_ys == [0.05] and pts.m_fit and pts.fit.sum() == 10
     for s_level in (0.0, 0.02):
         metric = fit.Metric(pts, 0.0, 0.0, s_level)
-        a_fit, _ = fit.linear_fit(m0, m1, metric)
-        assert a_fit == pytest.approx(a, rel=1e-12)
-        model = fit.Model(v0 + a_fit * d, 100.0 - 10.0 * a_fit)
-        assert metric.chi2(model) == pytest.approx(0.0, abs=1e-18)
+        a_fit, c2 = fit.model_minimum([(0.0, m0), (1.0, m1)], metric, -1.0, 2.0)
+        assert a_fit == pytest.approx(a, abs=3e-6)
+        assert c2 == pytest.approx(0.0, abs=1e-6)
 
 
 def test_a_minimum_that_the_runs_noise_does_not_bound_on_one_side_is_not_a_bracket():

@@ -16,7 +16,7 @@ from fempic.observe import observables as obs
 from fempic.study.effects import EFFECTS, camera_view
 
 __all__ = ["Metric", "Model", "Points", "bracket", "chi2_noise_var", "delta_detail", "delta_of",
-           "interp_model", "linear_fit", "minimise_1d", "model_minimum", "nearest_line",
+           "interp_model", "minimise_1d", "model_minimum", "nearest_line",
            "noise_shape", "profile_rows", "profiles_of", "response", "sample", "slope",
            "stderr_of"]
 
@@ -214,8 +214,9 @@ class Metric:
     to its own level: ``chi2(model)`` takes g times lambda = m_dot(model) / m_dot(data) (1
     without a measured m_dot), so that a model whose flux is a fraction of the data's cannot
     pass its whole miss off as a fluctuation of the level (a jammed bed: every velocity and
-    m_dot at 4 % of the data's would otherwise cost only (0.96 / s_level)^2).  ``dot`` and the
-    fits through runs use g itself (lambda = 1: a model near the data).  chi^2 = r' C^-1 r by
+    m_dot at 4 % of the data's would otherwise cost only (0.96 / s_level)^2).  ``dot`` (the
+    information J' C^-1 J of a stderr, the free directions) uses g itself (lambda = 1: a
+    model near the data).  chi^2 = r' C^-1 r by
     Sherman-Morrison.  A point the model has no value at (NaN) counts as a 100 % deviation.
 
     Free directions (``with_free``: the measured responses J_j = dv/du_j of causes already set,
@@ -359,14 +360,6 @@ def delta_detail(model, pts, mask, floor=0.05):
 def delta_of(model, pts, mask):
     """delta_detail's Delta alone."""
     return delta_detail(model, pts, mask)["delta"]
-
-
-def linear_fit(m0, m1, metric):
-    """a minimising chi^2 of m0 + a (m1 - m0) (closed form), and the information d'C^-1 d."""
-    d = metric.vec(m1) - metric.vec(m0)
-    r = -metric.vec(m0)
-    den = metric.dot(d, d)
-    return (metric.dot(d, r) / den if den > 0 else 0.0), den
 
 
 def bracket(evals, u):
