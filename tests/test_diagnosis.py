@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fempic.study import diagnosis, fit
+from fempic.study import diagnosis, fit, refine
 
 from fempic.case import CaseError, apply_overrides, load_case
 from fempic.observe.measured import MeasuredData
@@ -167,7 +167,7 @@ def test_the_line_through_two_runs_recovers_the_step_of_a_linear_response():
 
 
 def test_a_minimum_that_the_runs_noise_does_not_bound_on_one_side_is_not_a_bracket():
-    """diagnosis._unresolved_side on a response linear in u with the data at u = 0: chi^2(u) =
+    """refine.unresolved_side on a response linear in u with the data at u = 0: chi^2(u) =
     A u^2, A = 20 (10 fit points, each 0.004 per unit u against sigma = sqrt(0.002^2 +
     (0.01 * 0.2)^2)), and a run's chance in chi^2 from its own noise (half of C) sd =
     sqrt(4 * chi2 / 2 - 2 * 10 / 4).  With runs at 0.5, 0.6 and 2 and the minimum placed at
@@ -186,7 +186,7 @@ def test_a_minimum_that_the_runs_noise_does_not_bound_on_one_side_is_not_a_brack
         c = metric.chi2(fit.Model(v + 0.55 * d, 100.0))
         if s_sim == 0.01:
             assert c == pytest.approx(20 * 0.55 ** 2, rel=1e-9)
-        got = diagnosis._unresolved_side(evals, metric, 0.55, c, tol=0.05)
+        got = refine.unresolved_side(evals, metric, 0.55, c, tol=0.05)
         assert got == (None if want is None else pytest.approx(want, abs=1e-12)), (s_sim, us)
 
 

@@ -87,6 +87,7 @@ from fempic.study.fit import (Metric, Model, Points, bracket, data_error, delta_
                               model_minimum, nearest_line, noise_shape, profile_rows,
                               profiles_of, response, s_sim_pooled, sample, slope, stderr_of)
 from fempic.observe.measured import write_measured
+from fempic.study.refine import ensemble_profiles, mirror_probes, refine_candidate
 from fempic.study.report import report_md
 
 __all__ = ["apply_effects", "camera_sample", "compare", "diagnose", "diagnose_causes",
@@ -172,7 +173,6 @@ def compare_cmd(args):
 CAUSE_P = 0.01                  # a cause must beat chance at this level over all candidates
 CONFOUND_CHI2 = 3.841           # scipy.stats.chi2.ppf(0.95, 1): indistinguishable from the best
 CONFOUND_Z = 1.645              # or within this many chi2_sd (runs' chance), one-sided 95 %
-RESOLVE_Z = 2.0                 # a run's chi^2 this many chi2_sd above a minimum resolves it
 MAX_MEMBERS = 8                 # the largest seed ensemble `--ensemble auto` makes of a model
 MAX_WINDOW = 4                  # the longest sample window `--window auto` makes, x the case's
 
@@ -227,6 +227,111 @@ def solver_candidates(case, names=None):
     return out
 
 
+def _check_options(names, refine, max_runs, ensemble, max_members, window, max_window):
+    """CaseError naming the option, its value and what is allowed."""
+    for what, v in (("--refine", refine), ("--max-runs", max_runs)):
+        if not isinstance(v, int) or v < 0:
+            raise CaseError(f"{what} {v!r}: must be a whole number >= 0")
+    if names is not None:
+        unknown = [n for n in names if n not in EFFECTS]
+        if unknown:
+            raise CaseError(f"--candidates {','.join(unknown)}: unknown; allowed: "
+                            f"{', '.join(EFFECTS)}")
+    if not (ensemble == "auto" or (isinstance(ensemble, int) and ensemble >= 1)):
+        raise CaseError(f"--ensemble {ensemble!r}: must be auto or a whole number >= 1")
+    if not isinstance(max_members, int) or max_members < 1:
+        raise CaseError(f"--max-members {max_members!r}: must be a whole number >= 1")
+    if not (window == "auto" or (isinstance(window, int) and window >= 1)):
+        raise CaseError(f"--window {window!r}: must be auto or a whole number >= 1 (a factor "
+                        "on the case's time.sample_window)")
+    if not isinstance(max_window, int) or max_window < 1:
+        raise CaseError(f"--max-window {max_window!r}: must be a whole number >= 1")
+
+
+def _base_ok(what, jobs, sums):
+    """RunFailed when the base run or its re-seed (jobs[0], jobs[1]) failed."""
+    for k in (0, 1):
+        if "failed" in sums[k]:
+            raise RunFailed(f"diagnose: the base case's {what} ({jobs[k][1]}) failed, so "
+                            f"nothing can be compared: {sums[k]['failed']}", jobs[k][1])
+
+
+def _s_one_run(jobs, sums, pts, camera):
+    """One run's relative point noise from the base and its re-seed (fit.s_sim_pooled)."""
+    one = [Model(sample(profiles_of(d), pts, camera), r["m_dot"])
+           for (_, d), r in zip(jobs[:2], sums[:2])]
+    return s_sim_pooled([one], pts)
+
+
+def _averaging(jobs, sums, fine_job, pts, camera, window, max_window, ensemble, max_members,
+               t_data, batch_run, log):
+    """How every model evaluation averages (step 2): the sample window's factor, tried on the
+    base pair (`window` "auto") or given, then the seed ensemble's members, from one run's
+    noise against the data's error.  jobs, sums: the first batch (the base, its re-seed, the
+    probes, and the finer base last when fine_job is given), run again with the window and
+    as ensembles where chosen.  Returns (jobs, sums, fine_job, fine_sum, dict(s_data, s_case
+    (one run's s_sim over the case's window), s_single (over the window chosen), members,
+    window, asked, longest, tried))."""
+    from fempic.study import runner as runs
+    case = jobs[0][0]
+    s_data = data_error(pts)
+    s_case = s_single = _s_one_run(jobs, sums, pts, camera)
+    # the model is averaged over no more time than the data were (their averaging_time, when
+    # they give it): a flow still settling over the data's stretch is compared with the same
+    # stretch, and its noise averaged by seed ensembles instead
+    asked = members_for(s_case, s_data, max_window)     # what the noise alone asks for
+    longest = max_window
+    if window == "auto" and t_data is not None:
+        longest = max(1, min(max_window, int(math.floor(t_data / case.time.sample_window
+                                                        + 1e-9))))
+    w = min(asked, longest) if window == "auto" else window
+    if window == "auto" and asked > longest:
+        log(f"diagnose: the data were averaged over {t_data:g} s: the sample window is at "
+            f"most {longest}x the case's ({case.time.sample_window:g} s)")
+    tried = None
+    if w > 1 and window == "auto":
+        # tried on the base and its re-seed first: a state that lasts longer than the run (a
+        # flow that settles differently with another seed) is not averaged by a longer window,
+        # only by an ensemble.  The window is kept if it buys more noise per run time:
+        # t_run(w) s_w^2 < t_run(1) s_1^2 (a stationary noise gives s_w = s_1 / sqrt(w))
+        pair = _extend_jobs(jobs[:2], w)
+        pair_sums = runs.run_many(pair, log=log, run=batch_run, tolerate=True, reuse=True)
+        _base_ok(f"run with a {w}x window", pair, pair_sums)
+        s_w = _s_one_run(pair, pair_sums, pts, camera)
+        t1 = case.time.end
+        tw = pair[0][0].time.end
+        tried = dict(factor=w, s_sim=s_w, pays=bool(tw * s_w ** 2 < t1 * s_case ** 2))
+        if not tried["pays"]:
+            log(f"diagnose: over a {w}x window one run's s_sim is {s_w:.3g} (over the case's: "
+                f"{s_case:.3g}): the longer window does not average this noise; the case's "
+                "window is kept")
+            w = 1
+    if w > 1:
+        log(f"diagnose: s_sim {s_case:.3g} of one run against the data's {s_data:.3g}: every "
+            f"run's sample window is {w}x the case's ({w * case.time.sample_window:g} s); the "
+            "runs made go on from their checkpoints")
+        jobs = _extend_jobs(jobs, w)
+        case = jobs[0][0]
+        fine_job = jobs[-1] if fine_job is not None else None
+        sums = runs.run_many(jobs, log=log, run=batch_run, tolerate=True, reuse=True)
+        _base_ok(f"run with a {w}x window", jobs, sums)
+        s_single = _s_one_run(jobs, sums, pts, camera)
+    fine_sum = None
+    if fine_job is not None:            # the finer base: not a candidate's run
+        jobs.pop()
+        fine_sum = sums.pop()
+    members = members_for(s_single, s_data, max_members) if ensemble == "auto" else ensemble
+    if members > 1:
+        log(f"diagnose: s_sim {s_single:.3g} of one run against the data's {s_data:.3g}: "
+            f"every model evaluation is a seed ensemble of {members} runs")
+        sums = runs.run_ensembles(jobs, members, log=log, run=batch_run, tolerate=True,
+                                  reuse=True)
+        _base_ok("ensemble", jobs, sums)
+    return jobs, sums, fine_job, fine_sum, dict(
+        s_data=s_data, s_case=s_case, s_single=s_single, members=members, window=w,
+        asked=asked, longest=longest, tried=tried)
+
+
 def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3, max_runs=4,
              runs_dir=None, log=print, camera=None, exclude=(), base_dirs=None, free=(),
              resolution_check=None, ensemble="auto", max_members=MAX_MEMBERS, window="auto",
@@ -259,23 +364,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     costs the added time only, a member the whole run.  Returns the diagnosis.json dict
     (interfaces.md)."""
     from fempic.study import runner as runs
-    for what, v in (("--refine", refine), ("--max-runs", max_runs)):
-        if not isinstance(v, int) or v < 0:
-            raise CaseError(f"{what} {v!r}: must be a whole number >= 0")
-    if names is not None:
-        unknown = [n for n in names if n not in EFFECTS]
-        if unknown:
-            raise CaseError(f"--candidates {','.join(unknown)}: unknown; allowed: "
-                            f"{', '.join(EFFECTS)}")
-    if not (ensemble == "auto" or (isinstance(ensemble, int) and ensemble >= 1)):
-        raise CaseError(f"--ensemble {ensemble!r}: must be auto or a whole number >= 1")
-    if not isinstance(max_members, int) or max_members < 1:
-        raise CaseError(f"--max-members {max_members!r}: must be a whole number >= 1")
-    if not (window == "auto" or (isinstance(window, int) and window >= 1)):
-        raise CaseError(f"--window {window!r}: must be auto or a whole number >= 1 (a factor "
-                        "on the case's time.sample_window)")
-    if not isinstance(max_window, int) or max_window < 1:
-        raise CaseError(f"--max-window {max_window!r}: must be a whole number >= 1")
+    _check_options(names, refine, max_runs, ensemble, max_members, window, max_window)
     t_data = measured.averaging_time
     if t_data is not None and not (math.isfinite(t_data) and t_data > 0):
         raise CaseError(f"measured data: averaging_time = {t_data!r}: must be a time > 0 "
@@ -338,73 +427,16 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     # earlier runs are reused; the others run as many at once as cores (serially launched)
     # or one after the other on all ranks (mpirun); a run failing twice drops its candidate
     sums = runs.run_many(jobs, log=log, run=batch_run, tolerate=True, reuse=True)
-
-    def base_ok(what, jobs, sums):
-        for k in (0, 1):
-            if "failed" in sums[k]:
-                raise RunFailed(f"diagnose: the base case's {what} ({jobs[k][1]}) failed, so "
-                                f"nothing can be compared: {sums[k]['failed']}", jobs[k][1])
-
-    def s_one_run(jobs, sums):
-        one = [Model(sample(profiles_of(d), pts, camera), r["m_dot"])
-               for (_, d), r in zip(jobs[:2], sums[:2])]
-        return s_sim_pooled([one], pts)
-    base_ok("run", jobs, sums)
+    _base_ok("run", jobs, sums)
     # the simulation's noise against the data's own error: a longer sample window for every
     # run, then a seed ensemble for every model evaluation, when one run is noisier than the data
-    s_data = data_error(pts)
-    s_case = s_single = s_one_run(jobs, sums)
-    # the model is averaged over no more time than the data were (their averaging_time, when
-    # they give it): a flow still settling over the data's stretch is compared with the same
-    # stretch, and its noise averaged by seed ensembles instead
-    asked = members_for(s_case, s_data, max_window)     # what the noise alone asks for
-    longest = max_window
-    if window == "auto" and t_data is not None:
-        longest = max(1, min(max_window, int(math.floor(t_data / case.time.sample_window
-                                                        + 1e-9))))
-    w = min(asked, longest) if window == "auto" else window
-    if window == "auto" and asked > longest:
-        log(f"diagnose: the data were averaged over {t_data:g} s: the sample window is at "
-            f"most {longest}x the case's ({case.time.sample_window:g} s)")
-    tried = None
-    if w > 1 and window == "auto":
-        # tried on the base and its re-seed first: a state that lasts longer than the run (a
-        # flow that settles differently with another seed) is not averaged by a longer window,
-        # only by an ensemble.  The window is kept if it buys more noise per run time:
-        # t_run(w) s_w^2 < t_run(1) s_1^2 (a stationary noise gives s_w = s_1 / sqrt(w))
-        pair = _extend_jobs(jobs[:2], w)
-        pair_sums = runs.run_many(pair, log=log, run=batch_run, tolerate=True, reuse=True)
-        base_ok(f"run with a {w}x window", pair, pair_sums)
-        s_w = s_one_run(pair, pair_sums)
-        t1 = case.time.end
-        tw = pair[0][0].time.end
-        tried = dict(factor=w, s_sim=s_w, pays=bool(tw * s_w ** 2 < t1 * s_case ** 2))
-        if not tried["pays"]:
-            log(f"diagnose: over a {w}x window one run's s_sim is {s_w:.3g} (over the case's: "
-                f"{s_case:.3g}): the longer window does not average this noise; the case's "
-                "window is kept")
-            w = 1
-    if w > 1:
-        log(f"diagnose: s_sim {s_case:.3g} of one run against the data's {s_data:.3g}: every "
-            f"run's sample window is {w}x the case's ({w * case.time.sample_window:g} s); the "
-            "runs made go on from their checkpoints")
-        jobs = _extend_jobs(jobs, w)
-        case, reseed = jobs[0][0], jobs[1][0]
-        fine_job = jobs[-1] if fine_job is not None else None
-        sums = runs.run_many(jobs, log=log, run=batch_run, tolerate=True, reuse=True)
-        base_ok(f"run with a {w}x window", jobs, sums)
-        s_single = s_one_run(jobs, sums)
-    fine_sum = None
-    if fine_job is not None:            # the finer base: not a candidate's run
-        jobs.pop()
-        fine_sum = sums.pop()
-    members = members_for(s_single, s_data, max_members) if ensemble == "auto" else ensemble
-    if members > 1:
-        log(f"diagnose: s_sim {s_single:.3g} of one run against the data's {s_data:.3g}: "
-            f"every model evaluation is a seed ensemble of {members} runs")
-        sums = runs.run_ensembles(jobs, members, log=log, run=batch_run, tolerate=True,
-                                  reuse=True)
-        base_ok("ensemble", jobs, sums)
+    jobs, sums, fine_job, fine_sum, avg = _averaging(
+        jobs, sums, fine_job, pts, camera, window, max_window, ensemble, max_members, t_data,
+        batch_run, log)
+    case = jobs[0][0]
+    s_data, s_case, s_single, members = (avg[k] for k in ("s_data", "s_case", "s_single",
+                                                          "members"))
+    w, asked, longest, tried = (avg[k] for k in ("window", "asked", "longest", "tried"))
     run = runs.ensemble_runner(run, members)
     failed = {n: sums[2 + k]["failed"] for k, n in enumerate(cands) if "failed" in sums[2 + k]}
     for n in failed:
@@ -413,7 +445,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     jobs, sums = jobs[:2] + [jobs[2 + k] for k in keep], sums[:2] + [sums[2 + k] for k in keep]
     cands = {n: q for n, q in cands.items() if n not in failed}
     failed.update(invalid)
-    profs = [_profiles(d, members) for _, d in jobs]
+    profs = [ensemble_profiles(d, members) for _, d in jobs]
     models = [Model(sample(pr, pts, camera), r["m_dot"]) for pr, r in zip(profs, sums)]
     base, reseed = models[0], models[1]
     # the point noise varies over the points as the base's own spread does (noise_shape);
@@ -487,8 +519,8 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
         results[n] = dict(value=e.from_u(u), chi2=chi2(mlin), model=mlin,
                           evals=evals, u=u, refined=False, runs=1, far=(u - u0) * (u1 - u0) < 0,
                           dirs={u0: jobs[0][1], u1: jobs[2 + k][1]})
-    _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_run, log,
-                   failed, camera, chi2_0, n_all=len(results), members=members)
+    mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_run, log,
+                  failed, camera, chi2_0, cause_level(len(results)), members=members)
     # 4. refine the best solver candidates with real runs
     order = sorted(cands, key=lambda n: results[n]["chi2"])[:max(0, refine)]
     dof = max(1, n_fit - 1)
@@ -498,8 +530,8 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     def one(n, sub=None):
         how = run if sub is None else runs.ensemble_runner(runs.runner(sub, reuse=True),
                                                            members, sub)
-        return _refine(n, results[n], case, pts, metric, runs_dir, how, max_runs, log, failed,
-                       camera, members, poor=poor)
+        return refine_candidate(n, results[n], case, pts, metric, runs_dir, how, max_runs, log,
+                                failed, camera, members, poor=poor)
 
     def refine_all(order):
         if not order:
@@ -522,9 +554,10 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     # profile's shape while the other fits its level); every solver candidate whose runs lie
     # on one side gets the mirrored run, and the best of them are refined from there
     if refine > 0 and results and min(r["chi2"] for r in results.values()) > poor:
-        mirrored = _mirror_probes(results, cands, probes, case, pts, metric, runs_dir,
-                                  batch_run, log, failed, camera, chi2_0, n_all=len(results),
-                                  members=members, select="one_sided")
+        mirrored = mirror_probes(results, cands, probes, case, pts, metric, runs_dir,
+                                 batch_run, log, failed, camera, chi2_0,
+                                 cause_level(len(results)), members=members,
+                                 select="one_sided")
         again = [n for n in sorted(cands, key=lambda n: results[n]["chi2"])[:max(0, refine)]
                  if n in mirrored]
         refine_all(again)
@@ -575,7 +608,7 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
                 "uses the base case's seed noise alone")
             failed[f"{cause} (re-seeded)"] = str(err)
         else:
-            again = Model(sample(_profiles(d, members), pts, camera), summ["m_dot"])
+            again = Model(sample(ensemble_profiles(d, members), pts, camera), summ["m_dot"])
             devs.append((metric.vec(again) - metric.vec(results[cause]["model"]))
                         / math.sqrt(2))
             best_dir = results[cause].get("dirs", {}).get(results[cause]["u"])
@@ -816,144 +849,6 @@ def _windows(dirs):
         steady += bool((s.get("quasi_steady") or {}).get("reached"))
     return dict(runs=len(spans), quasi_steady=steady, shortest=min(spans), longest=max(spans),
                 mean=float(np.mean(spans)))
-
-
-def _profiles(run_dir, members):
-    """The profiles of the seed ensemble of `members` runs of run_dir (the run itself for one:
-    fempic.study.runner.ensemble_dir)."""
-    from fempic.study import runner as runs
-    return profiles_of(runs.ensemble_dir(run_dir, members))
-
-
-def _mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_run, log,
-                   failed, camera, chi2_0, n_all, members=1, select="far"):
-    """The second probe, on the other side: a run mirrored about the case value,
-    u0 - (u1 - u0) (u1 the probe; within the range and a valid case), after which the
-    candidate is scored on the piecewise-linear model through its runs.  Who gets one:
-    select "far" (step 3): a candidate whose straight-line fit lands on the other side of the
-    case value from its probe (the probe stepped away from the truth), and whose fit there
-    would be a cause (chi^2 gain above chi2.isf(0.01 / N, 1)); "one_sided" (after step 4,
-    when no candidate fits): every candidate whose runs all lie on one side of the case
-    value.  The mirrored runs of a case are the same for every data set, so a shared runs
-    directory makes them once.  Returns the names that got one."""
-    from fempic.study import runner as runs
-    level = cause_level(n_all)
-    jobs, who = [], []
-    for n, q0 in cands.items():
-        r, e = results[n], EFFECTS[n]
-        lo_u, hi_u = e.u_bounds()
-        u0, u1 = float(e.to_u(q0)), float(e.to_u(probes[n]))
-        um = float(np.clip(2 * u0 - u1, lo_u, hi_u))
-        if abs(um - u0) < 1e-9 * (hi_u - lo_u):
-            continue                    # the case value is at the edge of the range
-        if select == "far" and (not r["far"] or chi2_0 - r["chi2"] <= level):
-            continue
-        us = [ue for ue, _ in r["evals"]]
-        if select == "one_sided" and not (min(us) >= u0 - 1e-12 or max(us) <= u0 + 1e-12):
-            continue
-        q = e.from_u(um)
-        try:
-            jobs.append((apply_effects(case, {n: q}), runs_dir / f"{n}={q:.6g}"))
-        except CaseError as err:
-            failed[f"{n}={q:.6g}"] = f"not a valid case: {err}"
-            continue
-        who.append((n, um))
-    if not jobs:
-        return []
-    log("diagnose: far-side probes for " + ", ".join(n for n, _ in who))
-    sums = runs.run_ensembles(jobs, members, log=log, run=batch_run, tolerate=True, reuse=True)
-    for (n, um), (_, d), summ in zip(who, jobs, sums):
-        if "failed" in summ:
-            failed[d.name] = summ["failed"]
-            continue
-        r, e = results[n], EFFECTS[n]
-        r["evals"] = sorted(r["evals"] + [(um, Model(sample(_profiles(d, members), pts, camera),
-                                                     summ["m_dot"]))], key=lambda t: t[0])
-        r["dirs"][um] = d
-        u, c2 = model_minimum(r["evals"], metric, *e.u_bounds())
-        r.update(value=e.from_u(u), u=u, chi2=c2, model=interp_model(r["evals"], u),
-                 runs=r["runs"] + 1)
-    return [n for n, _ in who]
-
-
-def _unresolved_side(evals, metric, u, c, tol):
-    """The run to make when the minimum u (chi^2 c) of the model through the runs `evals` is
-    not resolved on one side: no run on that side has a chi^2 above c by more than
-    RESOLVE_Z of its own run noise (chi2_sd), while a run on the other side has.  The runs
-    there could have swapped with the one at the minimum by chance, so the minimum may lie
-    further out: the run mirrored about u from the nearest resolved run on the other side (at
-    least tol beyond the outermost run).  None when both sides are resolved, or neither is."""
-    above = {ue: metric.chi2(m) - c > RESOLVE_Z * metric.chi2_sd(m) for ue, m in evals}
-    side = {s: sorted((ue for ue in above if (ue - u) * s > 0), key=lambda ue: abs(ue - u))
-            for s in (-1, 1)}
-    res = {s: next((ue for ue in side[s] if above[ue]), None) for s in (-1, 1)}
-    for s in (-1, 1):
-        if res[s] is None and res[-s] is not None:
-            out = max([abs(ue - u) for ue in side[s]], default=0.0) + tol
-            return u + s * max(abs(res[-s] - u), out)
-    return None
-
-
-def _refine(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed, camera=None,
-            members=1, poor=math.inf):
-    """Stage 3 for one solver candidate: runs at the piecewise-linear model's minimum.  A run
-    that fails twice ends the refinement at the runs made (noted in `failed`).  A minimum at a
-    run that is not a fit (chi^2 above `poor`), and that the runs' noise does not bound on one
-    side, gets the run beyond it there (`_unresolved_side`)."""
-    from fempic.study import runner as runs
-    e = EFFECTS[n]
-    lo_u, hi_u = e.u_bounds()
-    evals = list(res["evals"])
-    dirs = dict(res.get("dirs", {}))
-    n_runs = res["runs"]
-    tol = 0.03 * (hi_u - lo_u)
-    for _ in range(max_runs):
-        u, c_min = model_minimum(evals, metric, lo_u, hi_u)
-        us = [ue for ue, _ in evals]
-        k = int(np.argmin([abs(u - ue) for ue in us]))
-        if abs(u - us[k]) < tol:
-            # the minimum at a run: done if runs bracket it; at the outermost run the model
-            # beyond is the last interval's extrapolation, so the run half that interval
-            # further out brackets it; where that is no fit and the runs' noise leaves one
-            # side unbounded, the run beyond it there (the further of the two)
-            nxt = []
-            if k == 0 and len(us) > 1 and us[0] - lo_u > tol:
-                nxt.append(max(lo_u, us[0] - 0.5 * (us[1] - us[0])))
-            elif k == len(us) - 1 and len(us) > 1 and hi_u - us[-1] > tol:
-                nxt.append(min(hi_u, us[-1] + 0.5 * (us[-1] - us[-2])))
-            beyond = _unresolved_side(evals, metric, u, c_min, tol) if c_min > poor else None
-            if beyond is not None:
-                nxt.append(float(np.clip(beyond, lo_u, hi_u)))
-            if not nxt:
-                break
-            u = max(nxt, key=lambda un: min(abs(un - ue) for ue in us))
-            if min(abs(u - ue) for ue in us) < tol:
-                break
-        q = e.from_u(u)
-        try:
-            c = apply_effects(case, {n: q})
-        except CaseError as err:        # the minimum lies where the case is not valid
-            log(f"diagnose: refining {n} stopped, {n} = {q:.6g} is not a valid case")
-            failed[f"{n}={q:.6g}"] = f"not a valid case: {err}"
-            break
-        d = runs_dir / f"{n}={q:.6g}"
-        log(f"diagnose: refining {n} at {q:.6g}")
-        try:
-            summ = runs.attempt(c, d, run, log)
-        except RunFailed as err:
-            log(f"diagnose: refining {n} stopped, the run at {q:.6g} failed twice")
-            failed[f"{n}={q:.6g}"] = str(err)
-            break
-        evals = sorted(evals + [(u, Model(sample(_profiles(d, members), pts, camera),
-                                          summ["m_dot"]))], key=lambda t: t[0])
-        dirs[u] = d
-        n_runs += 1
-    # the candidate's figures are those of the model through its runs at its minimum, not of
-    # its best run: the least chi^2 of several noisy runs is biased low, and the refinement
-    # stops within 3 % of the range of a run, which the model's minimum is not held to
-    u_m, c_m = model_minimum(evals, metric, lo_u, hi_u)
-    return dict(value=e.from_u(u_m), chi2=c_m, model=interp_model(evals, u_m),
-                evals=evals, u=u_m, refined=True, runs=n_runs, dirs=dirs)
 
 
 def diagnose_cmd(args):
