@@ -37,13 +37,13 @@ candidates.png, runs/).
 # model's, as with a real rig.
 
 # +
-import json
 from pathlib import Path
 
 import numpy as np
 from mpi4py import MPI
 
 from fempic.observe import plots
+from fempic.observe.output import write_json
 from fempic.study import diagnosis
 from fempic.case import apply_overrides
 from fempic.study.effects import split_effects
@@ -91,9 +91,10 @@ measured = read_measured(out / "hidden.csv")
 
 # # The diagnosis
 #
-# `fempic diagnose` (fempic/diagnosis.py) in five steps:
+# `fempic diagnose` (fempic/study/diagnosis.py; docs/diagnosis.md) in five steps:
 #
-# 1. every second measured line is held out; the fit uses the others and m_dot;
+# 1. the lines closer than two filter lengths form groups, and every second group is held
+#    out; the fit uses the others and m_dot;
 # 2. the noise: the camera's vy_err, the simulation's own (base run against a re-seeded base
 #    run), and the simulation's flux level as one correlated mode; when one run is noisier
 #    than the data, a longer window is tried and every model evaluation may be a seed
@@ -102,13 +103,13 @@ measured = read_measured(out / "hidden.csv")
 #    two runs; measurement candidates fitted exactly on the base run (no run);
 # 4. the best few refined with real runs at the minimum of chi^2;
 # 5. the best is the cause if its chi^2 gain beats chance at the 1 % level over all
-#    candidates (Bonferroni), else "none".
+#    candidates (Bonferroni) and it lowers Delta on the held-out lines, else "none".
 
 # +
 names = args.candidates.split(",") if args.candidates else None
-rep = diagnosis.diagnose(case, measured, out, run=run, names=names, refine=args.refine,
-                         max_runs=args.max_runs, log=say, window=args.window,
-                         ensemble=args.ensemble)
+rep = diagnosis.diagnose_causes(case, measured, out, max_causes=1, run=run, names=names,
+                                refine=args.refine, max_runs=args.max_runs, log=say,
+                                window=args.window, ensemble=args.ensemble)
 models = rep.pop("_models")
 # -
 
@@ -118,7 +119,7 @@ models = rep.pop("_models")
 # on all points and on the held-out lines alone: the gain on data the fit did not use.
 
 if comm.rank == 0:
-    (out / "diagnosis.json").write_text(json.dumps(rep, indent=1, allow_nan=True))
+    write_json(out / "diagnosis.json", rep)
     md = diagnosis.report_md(rep, f"demos/diagnose.py (hidden: {args.effect})")
     (out / "diagnosis.md").write_text(md)
     plots.plot_diagnosis(models["pts"], models["base"], models["after"], rep,
