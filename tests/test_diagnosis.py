@@ -148,11 +148,9 @@ def _points(v_meas, err, ys=(0.045, 0.05), m_dot=100.0, m_err=1.0):
                                  "vy_err": np.full(2 * n, err)})
 
 
-def test_the_line_through_two_runs_recovers_the_step_of_a_linear_response():
-    """Data exactly on the line m0 + a (m1 - m0): the minimum of chi^2 along the line through
-    the two runs (the screening's fit, step 3) is at a, to the minimiser's tolerance (1e-6 of
-    the searched range, here 3), and chi^2 there is 0.  The second line is held out, m_dot is
-    in the fit, so the level mode's lambda varies along the line (1 at a)."""
+def test_linear_fit_recovers_the_step_of_a_linear_response():
+    """Data exactly on the line m0 + a (m1 - m0): the closed-form least squares gives a to
+    round-off, and chi^2 there is 0.  The second line is held out, m_dot is in the fit."""
     v0 = -0.2 * np.ones(20)
     d = -0.05 * np.linspace(0.5, 1.5, 20)
     m0, m1 = fit.Model(v0, 100.0), fit.Model(v0 + d, 90.0)
@@ -161,9 +159,10 @@ def test_the_line_through_two_runs_recovers_the_step_of_a_linear_response():
     assert pts.held_ys == [0.05] and pts.m_fit and pts.fit.sum() == 10
     for s_level in (0.0, 0.02):
         metric = fit.Metric(pts, 0.0, 0.0, s_level)
-        a_fit, c2 = fit.model_minimum([(0.0, m0), (1.0, m1)], metric, -1.0, 2.0)
-        assert a_fit == pytest.approx(a, abs=3e-6)
-        assert c2 == pytest.approx(0.0, abs=1e-6)
+        a_fit, _ = fit.linear_fit(m0, m1, metric)
+        assert a_fit == pytest.approx(a, rel=1e-12)
+        model = fit.Model(v0 + a_fit * d, 100.0 - 10.0 * a_fit)
+        assert metric.chi2(model) == pytest.approx(0.0, abs=1e-18)
 
 
 def test_a_minimum_that_the_runs_noise_does_not_bound_on_one_side_is_not_a_bracket():
@@ -264,8 +263,7 @@ def test_chi2_counts_the_flux_level_as_one_correlated_mode():
     for s_level in (0.0, 0.02):
         metric = fit.Metric(pts, 0.005, 0.0, s_level)
         r = metric.vec(off)
-        g = 1.01 * metric.g             # the model's own level: its m_dot 101 against 100
-        C = np.diag(metric.d) + np.outer(g, g)
+        C = np.diag(metric.d) + np.outer(metric.g, metric.g)
         assert metric.chi2(off) == pytest.approx(r @ np.linalg.solve(C, r), rel=1e-10)
     free = fit.Metric(pts, 0.0, 0.0, 0.0).chi2(off)
     by_hand = np.sum((0.01 * v[pts.fit] / 0.002) ** 2) + (1.0 / 1.0) ** 2
@@ -274,32 +272,6 @@ def test_chi2_counts_the_flux_level_as_one_correlated_mode():
     # / 0.02 has chi^2 = 0.25 * g'C^-1 g = 0.25 * G / (1 + G), G = g'D^-1 g, which is < 0.25
     lev = fit.Metric(pts, 0.0, 0.0, 0.02).chi2(off)
     assert lev < 0.25 and lev < free / 30
-
-
-def test_a_bed_that_stops_is_not_a_fluctuation_of_the_flux_level():
-    """The level mode is the model's own noise, relative to the model's own level (Metric's
-    lambda = m_dot(model) / m_dot(data)).  A jammed bed, every velocity and m_dot at 4 % of
-    the data's, with the base's level known to s_level = 10 % (a swinging flux), against
-    data with 1 % errors: with the data's level noise (lambda = 1) it would be a -9.6 sigma
-    fluctuation of the level, chi^2 = 0.96^2 / s_level^2 G / (1 + G) < 92 (G = g'D^-1 g), and
-    would beat a model that keeps the flow and misses the profile's shape by 10 % (chi^2 100
-    at each of 10 points).  Its own level noise, 0.4 %, absorbs only its share: chi^2 is the
-    dense solve with C = D + lambda^2 g g' (1e-10), and more than ten times the shape miss's."""
-    v = -0.2 * np.linspace(0.8, 1.2, 20)
-    pts = fit.Points(_points(v, 0.002, m_dot=100.0, m_err=1.0))
-    metric = fit.Metric(pts, 0.0, 0.0, 0.1)
-    jam = fit.Model(0.04 * v, 4.0)
-    assert metric.level(jam) == pytest.approx(0.04, rel=1e-12)
-    r = metric.vec(jam)
-    g = 0.04 * metric.g
-    assert metric.chi2(jam) == pytest.approx(r @ np.linalg.solve(np.diag(metric.d)
-                                                                 + np.outer(g, g), r), rel=1e-10)
-    as_the_data_level = metric.dot(r, r)
-    assert as_the_data_level < 0.96 ** 2 / 0.1 ** 2
-    shape = v.copy()
-    shape[pts.fit] *= 1.0 + 0.1 * np.where(np.arange(pts.fit.sum()) % 2, 1.0, -1.0)
-    miss = metric.chi2(fit.Model(shape, 100.0))
-    assert as_the_data_level < miss < metric.chi2(jam) / 10
 
 
 def test_the_point_noise_follows_each_bins_own_spread(tmp_path):
@@ -367,8 +339,7 @@ def test_free_directions_are_fitted_in_closed_form():
     assert both.chi2(model) == pytest.approx(0.0, abs=1e-9 * metric.chi2(model))
     assert both.shift(model) == pytest.approx([-1.5, 0.7], rel=1e-9)
     one = metric.with_free([j1])
-    g = metric.level(model) * metric.g          # the model's own level (its m_dot)
-    C = np.diag(metric.d) + np.outer(g, g)
+    C = np.diag(metric.d) + np.outer(metric.g, metric.g)
     Ci = np.linalg.inv(C)
     b = (j1 @ Ci @ r) / (j1 @ Ci @ j1)
     res = r - b * j1

@@ -28,8 +28,8 @@ The diagnosis, step by step (``diagnose``):
    mesh.size / F and time.dt / F, the model's discretisation error, is a free direction.
 3. Runs: the base case, its re-seed, and for each solver candidate (parameter or physics) one
    probe run at Effect.probe(q0), side by side on the cores.  A solver candidate is scored
-   first on the straight line through its two runs (the linear response, in log q for
-   log-scaled parameters; chi^2 minimised along it as in step 4); a measurement candidate is exact and needs no
+   first on the straight line through its two runs (the linear response, fitted in closed
+   form, in log q for log-scaled parameters); a measurement candidate is exact and needs no
    run: eq. (M1) applied to the base run's profiles, minimised over its parameter.
 4. The `refine` best solver candidates are refined: the profile is modelled piecewise-linearly
    in q through all of the candidate's runs, chi^2 minimised on that model (grid, then
@@ -83,7 +83,7 @@ from fempic.errors import RunFailed
 from fempic.study.effects import (EFFECTS, apply_effects, camera_sample, case_value,
                                   pair_run_noise, split_effects)
 from fempic.study.fit import (Metric, Model, Points, bracket, data_error, delta_detail,
-                              delta_of, interp_model, members_for, minimise_1d,
+                              delta_of, interp_model, linear_fit, members_for, minimise_1d,
                               model_minimum, nearest_line, noise_shape, profile_rows,
                               profiles_of, response, s_sim_pooled, sample, slope, stderr_of)
 from fempic.observe.measured import write_measured
@@ -513,11 +513,13 @@ def diagnose(case, measured, out, run=None, names=None, hold_out=None, refine=3,
     for k, (n, q0) in enumerate(cands.items()):
         e, m1 = EFFECTS[n], models[2 + k]
         u0, u1 = float(e.to_u(q0)), float(e.to_u(probes[n]))
+        a, _ = linear_fit(base, m1, metric)
+        lo_u, hi_u = e.u_bounds()
+        u = float(np.clip(u0 + a * (u1 - u0), lo_u, hi_u))
         evals = sorted([(u0, base), (u1, m1)], key=lambda t: t[0])
-        u, _ = model_minimum(evals, metric, *e.u_bounds())
         mlin = interp_model(evals, u)
         results[n] = dict(value=e.from_u(u), chi2=chi2(mlin), model=mlin,
-                          evals=evals, u=u, refined=False, runs=1, far=(u - u0) * (u1 - u0) < 0,
+                          evals=evals, u=u, refined=False, runs=1, far=a < 0,
                           dirs={u0: jobs[0][1], u1: jobs[2 + k][1]})
     mirror_probes(results, cands, probes, case, pts, metric, runs_dir, batch_run, log,
                   failed, camera, chi2_0, cause_level(len(results)), members=members)

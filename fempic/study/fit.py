@@ -16,7 +16,7 @@ from fempic.observe import observables as obs
 from fempic.study.effects import EFFECTS, camera_view
 
 __all__ = ["Metric", "Model", "Points", "bracket", "chi2_noise_var", "delta_detail", "delta_of",
-           "interp_model", "minimise_1d", "model_minimum", "nearest_line",
+           "interp_model", "linear_fit", "minimise_1d", "model_minimum", "nearest_line",
            "noise_shape", "profile_rows", "profiles_of", "response", "sample", "slope",
            "stderr_of"]
 
@@ -210,14 +210,8 @@ class Metric:
     and g the simulation's flux level, known only to s_level (the base run's batch-means
     error of m_dot, relative): every velocity and m_dot scale with it together, so this part of
     the noise is one correlated mode, not n independent ones (without it, any candidate that
-    shifts the level by 1 % "explains" noise).  The level's noise is the model's own, relative
-    to its own level: ``chi2(model)`` takes g times lambda = m_dot(model) / m_dot(data) (1
-    without a measured m_dot), so that a model whose flux is a fraction of the data's cannot
-    pass its whole miss off as a fluctuation of the level (a jammed bed: every velocity and
-    m_dot at 4 % of the data's would otherwise cost only (0.96 / s_level)^2).  ``dot`` (the
-    information J' C^-1 J of a stderr, the free directions) uses g itself (lambda = 1: a
-    model near the data).  chi^2 = r' C^-1 r by
-    Sherman-Morrison.  A point the model has no value at (NaN) counts as a 100 % deviation.
+    shifts the level by 1 % "explains" noise).  chi^2 = r' C^-1 r by Sherman-Morrison.  A point
+    the model has no value at (NaN) counts as a 100 % deviation.
 
     Free directions (``with_free``: the measured responses J_j = dv/du_j of causes already set,
     per unit of their u) are nuisance parameters: every model may move along them at no cost,
@@ -253,13 +247,11 @@ class Metric:
         r = np.where(np.isfinite(model.v[self.mask]), model.v[self.mask] - p.v[self.mask], miss)
         return np.append(r, model.m_dot - p.m_dot) if self.m_on else r
 
-    def _dot(self, a, b, lam2=1.0):
-        """a' C^-1 b (Sherman-Morrison), no free directions; C's level mode lambda g
-        (lam2 = lambda^2)."""
+    def _dot(self, a, b):
+        """a' C^-1 b (Sherman-Morrison), no free directions."""
         a, b = np.nan_to_num(a), np.nan_to_num(b)
         ga, gb = np.sum(self.g * a / self.d), np.sum(self.g * b / self.d)
-        gg = self._gg if lam2 == 1.0 else 1.0 + lam2 * (self._gg - 1.0)
-        return float(np.sum(a * b / self.d) - lam2 * ga * gb / gg)
+        return float(np.sum(a * b / self.d) - ga * gb / self._gg)
 
     def with_free(self, directions):
         """This metric with the vectors `directions` (each of vec's length) free."""
@@ -274,35 +266,17 @@ class Metric:
     def _proj(self, a):
         return np.array([self._dot(j, a) for j in self.free])
 
-    def dot(self, a, b, lam2=1.0):
-        """a' C^-1 b, projected off the free directions (C's level mode lambda g, lam2 =
-        lambda^2)."""
+    def dot(self, a, b):
+        """a' C^-1 b, projected off the free directions."""
         if not self.free:
-            return self._dot(a, b, lam2)
-        if lam2 == 1.0:
-            G_inv, pa, pb = self._Ginv, self._proj(a), self._proj(b)
-        else:
-            pa = np.array([self._dot(j, a, lam2) for j in self.free])
-            pb = np.array([self._dot(j, b, lam2) for j in self.free])
-            G_inv = np.linalg.pinv(np.array([[self._dot(i, j, lam2) for j in self.free]
-                                             for i in self.free]))
-        return self._dot(a, b, lam2) - float(pa @ G_inv @ pb)
-
-    def level(self, model):
-        """lambda of the model's level mode: its m_dot over the data's (1 without a measured
-        m_dot, or where the model's m_dot is not a number; 0 for a model that does not flow)."""
-        m = self.pts.m_dot
-        if not m or not np.isfinite(model.m_dot):
-            return 1.0
-        return max(float(model.m_dot), 0.0) / float(m)
+            return self._dot(a, b)
+        return self._dot(a, b) - float(self._proj(a) @ self._Ginv @ self._proj(b))
 
     def shift(self, model):
         """b minimising chi^2 of the model moved along the free directions (one per direction)."""
         if not self.free:
             return np.zeros(0)
-        lam2, r = self.level(model) ** 2, self.vec(model)
-        G = np.array([[self._dot(i, j, lam2) for j in self.free] for i in self.free])
-        return -np.linalg.pinv(G) @ np.array([self._dot(j, r, lam2) for j in self.free])
+        return -self._Ginv @ self._proj(self.vec(model))
 
     def free_sigma(self):
         """sqrt of the diagonal of (J' C^-1 J)^-1: each free direction's data error (in u)."""
@@ -310,7 +284,7 @@ class Metric:
 
     def chi2(self, model):
         r = self.vec(model)
-        return self.dot(r, r, self.level(model) ** 2)
+        return self.dot(r, r)
 
     def chi2_sd(self, model):
         """The standard deviation of chi2(model) that the model's own run noise gives
@@ -360,6 +334,14 @@ def delta_detail(model, pts, mask, floor=0.05):
 def delta_of(model, pts, mask):
     """delta_detail's Delta alone."""
     return delta_detail(model, pts, mask)["delta"]
+
+
+def linear_fit(m0, m1, metric):
+    """a minimising chi^2 of m0 + a (m1 - m0) (closed form), and the information d'C^-1 d."""
+    d = metric.vec(m1) - metric.vec(m0)
+    r = -metric.vec(m0)
+    den = metric.dot(d, d)
+    return (metric.dot(d, r) / den if den > 0 else 0.0), den
 
 
 def bracket(evals, u):
