@@ -102,7 +102,7 @@ def unresolved_side(evals, metric, u, c, tol):
 
 def refine_candidate(n, res, case, pts, metric, runs_dir, run, max_runs, log, failed,
                      camera=None, members=1, poor=math.inf):
-    """Stage 3 for one solver candidate: runs at the piecewise-linear model's minimum.  A run
+    """Step 4 for one solver candidate: runs at the piecewise-linear model's minimum.  A run
     that fails twice ends the refinement at the runs made (noted in `failed`).  A minimum at a
     run that is not a fit (chi^2 above `poor`), and that the runs' noise does not bound on one
     side, gets the run beyond it there (`unresolved_side`)."""
