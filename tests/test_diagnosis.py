@@ -646,6 +646,42 @@ def test_diagnose_command_writes_the_interface_files(hidden, tmp_path):
                  "--out", str(tmp_path / "bad")]) == 2
 
 
+def test_the_diagnose_demo_is_the_diagnosis(hidden, tmp_path):
+    """demos/diagnose.py as a user runs it (`python demos/diagnose.py --effect p_s=10
+    --candidates p_s --refine 0 --max-runs 0`): its case, data seed, camera noise and noise
+    seed are the fixture's, so its data are the fixture's p_s = 10 data, and the fixture's
+    runs (copied into its output folder, where the tests before it made them) are reused.
+    Reference: the library's diagnosis of
+    the same data with the same options, made first into the same runs folder (its one new
+    run, the cause's re-seed, is then the demo's too): the demo must name the same cause with
+    the same fitted value and stderr (to round-off), p_s, with the held-out Delta falling, and
+    write diagnosis.json, diagnosis.md and the two figures."""
+    import json
+    import shutil
+    import subprocess
+    import sys
+    case, data, out = hidden
+    demo = tmp_path / "demo"
+    shutil.copytree(out / "truth" / "p_s=10", demo / "truth")
+    for d in ("base", "base_seed2", "p_s=30"):          # made by the tests above, if run
+        if (out / "runs" / d).is_dir():
+            shutil.copytree(out / "runs" / d, demo / "runs" / d)
+    ref = diagnosis.diagnose_causes(case, data["p_s=10"], tmp_path / "ref", max_causes=1,
+                                    names=["p_s"], refine=0, max_runs=0,
+                                    runs_dir=demo / "runs", log=lambda s: None)
+    subprocess.run([sys.executable, "demos/diagnose.py", "--effect", "p_s=10", "--candidates",
+                    "p_s", "--refine", "0", "--max-runs", "0", "--out", str(demo)],
+                   check=True, capture_output=True)
+    rep = json.loads((demo / "diagnosis.json").read_text())
+    assert rep["cause"] == ref["cause"] == "p_s"
+    got, want = rep["fitted"]["p_s"], ref["fitted"]["p_s"]
+    assert got["value"] == pytest.approx(want["value"], rel=1e-9)
+    assert got["stderr"] == pytest.approx(want["stderr"], rel=1e-6)
+    assert rep["gain"]["held_out_delta_after"] < rep["gain"]["held_out_delta_before"]
+    for f in ("hidden.csv", "diagnosis.md", "diagnosis.png", "candidates.png"):
+        assert (demo / f).stat().st_size > 0, f
+
+
 def test_a_candidate_whose_runs_fail_is_dropped_and_reported(hidden, tmp_path):
     """The p_s probe made to fail (both tries): the diagnosis goes on with the other
     candidates, names p_s in failed_runs and in diagnosis.md, and ranks no p_s.  The other runs
