@@ -651,11 +651,11 @@ def test_the_diagnose_demo_is_the_diagnosis(hidden, tmp_path):
     --candidates p_s --refine 0 --max-runs 0`): its case, data seed, camera noise and noise
     seed are the fixture's, so its data are the fixture's p_s = 10 data, and the fixture's
     runs (copied into its output folder, where the tests before it made them) are reused.
-    Reference: the library's diagnosis of
-    the same data with the same options, made first into the same runs folder (its one new
-    run, the cause's re-seed, is then the demo's too): the demo must name the same cause with
-    the same fitted value and stderr (to round-off), p_s, with the held-out Delta falling, and
-    write diagnosis.json, diagnosis.md and the two figures."""
+    Reference: the library's diagnosis of the same data with the same options, made first
+    into the same runs folder (its one new run, the cause's re-seed, is then the demo's too):
+    the demo must name the same cause with the same fitted value and stderr (to round-off),
+    p_s, with the held-out Delta falling, and write diagnosis.json, diagnosis.md and the two
+    figures."""
     import json
     import shutil
     import subprocess
